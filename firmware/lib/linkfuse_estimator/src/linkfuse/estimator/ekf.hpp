@@ -1,0 +1,422 @@
+// Planar N-link EKF: free-dynamics process model, gyroscopes, centripetal accelerometers (dynamic
+// measurement fusion), magnetometers (single or coupled pair; initial or previous-step
+// reference), magnetic disturbance gating and numerical guards. Fixed size, no heap, no
+// exceptions: the same code runs on the MCU and on the host.
+//
+//   PlanarEkf<2, float> ekf;
+//   ekf.setup(sledRigParams<2, float>());
+//   ekf.step(sample, dt_s);            // predict + every enabled update
+//   ekf.x(), ekf.P(), ekf.status()
+#pragma once
+
+#include <array>
+#include <cmath>
+#include <cstdint>
+#include <limits>
+
+#include "layout.hpp"
+#include "linalg.hpp"
+#include "models.hpp"
+#include "params.hpp"
+#include "planar_dynamics.hpp"
+
+namespace linkfuse::est {
+
+// Bits of the per-step status word (also streamed in STATE frames).
+enum StatusBits : std::uint32_t {
+  kStatusGyroUsed = 1u << 0,
+  kStatusAccelUsed = 1u << 1,
+  kStatusMagUsed = 1u << 2,
+  kStatusMagDisturbed = 1u << 3,    // norm gate fired: R inflated or update skipped
+  kStatusMagSkipped = 1u << 4,      // a fresh reading did not update (gate, no reference yet)
+  kStatusInputNonFinite = 1u << 5,  // a sensor delivered NaN/inf: that sensor was skipped
+  kStatusSaturated = 1u << 6,       // a sensor at its range limit: kept out of the update
+  kStatusUpdateRejected = 1u << 7,  // innovation covariance not positive definite / non-finite
+  kStatusReset = 1u << 8,           // state or covariance diverged: reset to the prior
+  kStatusClamped = 1u << 9,         // an angle was clamped to its joint limit
+  kStatusBadDt = 1u << 10,          // non-finite, non-positive or > 1 s sample period: no predict
+  kStatusPredictFailed = 1u << 11,  // mass matrix not positive definite: no predict
+  kStatusMagRefCaptured = 1u << 12, // a magnetometer reference was taken this step
+};
+
+struct Counters {
+  std::uint32_t steps = 0;
+  std::uint32_t nonfinite_inputs = 0;
+  std::uint32_t saturated = 0;
+  std::uint32_t rejected_updates = 0;
+  std::uint32_t resets = 0;
+  std::uint32_t mag_gated = 0;
+  std::uint32_t clamps = 0;
+  std::uint32_t bad_dt = 0;
+};
+
+enum class UpdateKind : unsigned char { kGyro = 0, kAccel, kMag, kCount };
+
+// Derived once from Params (VQF's Coefficients): everything the hot path should not recompute.
+template <int N, typename S>
+struct Coefficients {
+  ChainCoefficients<N, S> chain;
+  S mag_var_a_uT2 = S(0), mag_var_b_uT2 = S(0), mag_ref_var_uT2 = S(0);
+  S gyro_sat_rad_s = S(0), accel_sat_m_s2 = S(0);
+  Mat2<S> R_link_mag_a[N];  // in-plane blocks of the magnetometer mountings
+};
+
+template <int N, typename S>
+struct MagReference {
+  Vec2<S> z_uT = Vec2<S>::Zero();  // m_W (initial) or z_prev (previous step), see models.hpp
+  S var_uT2 = S(0);
+  bool valid = false;
+};
+
+template <int N, typename S = float>
+class PlanarEkf {
+ public:
+  using Layout = StateLayout<N>;
+  static constexpr int kDim = Layout::kDim;
+  using StateVec = Vec<S, kDim>;
+  using StateCov = Mat<S, kDim, kDim>;
+
+  // Validates nothing that could throw; call once, then step(). Also resets.
+  void setup(const Params<N, S>& params) {
+    params_ = params;
+    coeffs_.chain.setup(params_);
+    coeffs_.mag_var_a_uT2 = params_.mag_noise_uT * params_.mag_noise_uT;
+    coeffs_.mag_var_b_uT2 = params_.mag_b_noise_uT * params_.mag_b_noise_uT;
+    coeffs_.mag_ref_var_uT2 = params_.mag_ref_noise_uT * params_.mag_ref_noise_uT;
+    coeffs_.gyro_sat_rad_s = params_.gyro_range_rad_s * (S(1) - params_.saturation_margin);
+    coeffs_.accel_sat_m_s2 = params_.accel_range_m_s2 * (S(1) - params_.saturation_margin);
+    for (int i = 0; i < N; ++i)
+      coeffs_.R_link_mag_a[i] = params_.mag_a[i].R_link_sensor.template block<2, 2>(0, 0);
+    counters_ = Counters{};
+    reset();
+  }
+
+  // The documented prior: angles q0 from params, rates 0, biases 0 (or kept, see keep_bias),
+  // covariance diag(sigma0^2); clones and magnetometer references invalid.
+  void reset(bool keep_bias = false) {
+    StateVec bias_keep = x_;
+    x_.setZero();
+    P_.setZero();
+    for (int i = 0; i < N; ++i) {
+      x_(Layout::angle(i)) = params_.links[i].q0_rad;
+      P_(Layout::angle(i), Layout::angle(i)) = sq(params_.sigma0_angle_rad);
+      P_(Layout::rate(i), Layout::rate(i)) = sq(params_.sigma0_rate_rad_s);
+      if (params_.sensors.estimate_gyro_bias) {
+        P_(Layout::gyroBias(i), Layout::gyroBias(i)) = sq(params_.sigma0_gyro_bias_rad_s);
+        if (keep_bias && std::isfinite(bias_keep(Layout::gyroBias(i))))
+          x_(Layout::gyroBias(i)) = bias_keep(Layout::gyroBias(i));
+      }
+      mag_ref_[i] = MagReference<N, S>{};
+    }
+  }
+
+  // Sets link i's initial magnetometer reference m_W (world frame, in-plane, uT) from a
+  // calibration made before the run.
+  void setMagReference(int link, const Vec2<S>& m_world_uT, S var_uT2) {
+    mag_ref_[link].z_uT = m_world_uT;
+    mag_ref_[link].var_uT2 = var_uT2;
+    mag_ref_[link].valid = true;
+  }
+
+  // Sets the state mean and keeps P (a known start: e.g. the pose found in a rest phase).
+  void setMean(const StateVec& x) {
+    if (allFinite(x)) x_ = x;
+  }
+
+  // Sets the gyro bias estimate (e.g. from a rest phase) with its variance.
+  void setGyroBias(int link, S bias_rad_s, S var) {
+    x_(Layout::gyroBias(link)) = bias_rad_s;
+    if (params_.sensors.estimate_gyro_bias) {
+      zeroRowCol(Layout::gyroBias(link));
+      P_(Layout::gyroBias(link), Layout::gyroBias(link)) = var;
+    }
+  }
+
+  void step(const Sample<N, S>& sample, S dt_s) {
+    status_ = 0;
+    ++counters_.steps;
+    predict(dt_s);
+    update(sample);
+  }
+
+  // Process model: RK4 of the free chain dynamics, P = Phi P Phi^T + Q on [q; qd], cross terms
+  // with biases and clones propagated, bias random walk. Q: discreteProcessNoise().
+  void predict(S dt_s) {
+    if (!std::isfinite(dt_s) || !(dt_s > S(0)) || dt_s > S(1)) {
+      status_ |= kStatusBadDt;
+      ++counters_.bad_dt;
+      return;
+    }
+    constexpr int D2 = Layout::kDyn;
+    Vec<S, D2> z = x_.template head<D2>();
+    rk4Step<N, S>(coeffs_.chain, z, dt_s, rk4_);
+    if (!rk4_.ok || !allFinite(rk4_.z) || !allFinite(rk4_.Phi)) {
+      status_ |= kStatusPredictFailed;
+      guardReset();
+      return;
+    }
+    x_.template head<D2>() = rk4_.z;
+    const Mat<S, D2, D2> pdd = P_.template topLeftCorner<D2, D2>();
+    P_.template topLeftCorner<D2, D2>() =
+        rk4_.Phi * pdd * rk4_.Phi.transpose() +
+        discreteProcessNoise<N, S>(rk4_.L0, params_.torque_psd_N2m2s, dt_s);
+    const Mat<S, D2, kDim - D2> pdr = P_.template topRightCorner<D2, kDim - D2>();
+    P_.template topRightCorner<D2, kDim - D2>() = rk4_.Phi * pdr;
+    P_.template bottomLeftCorner<kDim - D2, D2>() =
+        P_.template topRightCorner<D2, kDim - D2>().transpose();
+    if (params_.sensors.estimate_gyro_bias)
+      for (int i = 0; i < N; ++i)
+        P_(Layout::gyroBias(i), Layout::gyroBias(i)) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
+    clampJoints();
+    checkHealth();
+  }
+
+  // Every enabled measurement update for one tick of raw data.
+  void update(const Sample<N, S>& s) {
+    const SensorSet& ss = params_.sensors;
+    clearNis();
+    std::array<bool, N> gyro_ok{}, accel_ok{};
+    Vec<S, N> gyro_z = Vec<S, N>::Zero();
+    std::array<Vec2<S>, N> accel_xy{};
+    for (int i = 0; i < N; ++i) {
+      const Mat3<S>& r = params_.imu[i].R_link_sensor;
+      gyro_ok[i] = usable(s.flags[i] & kSampleGyro, s.gyro_rad_s[i], coeffs_.gyro_sat_rad_s);
+      accel_ok[i] = usable(s.flags[i] & kSampleAccel, s.accel_m_s2[i], coeffs_.accel_sat_m_s2);
+      if (gyro_ok[i]) gyro_z(i) = r.row(2).dot(s.gyro_rad_s[i]);
+      if (accel_ok[i]) accel_xy[i] = (r * s.accel_m_s2[i]).template head<2>();
+    }
+    if (ss.gyro && any(gyro_ok)) {
+      gyroMeasurement<N, S>(params_, x_, gyro_z, gyro_ok, meas_n_);
+      if (fuse<N>(meas_n_, UpdateKind::kGyro)) status_ |= kStatusGyroUsed;
+    }
+    if (ss.accel && any(accel_ok)) {
+      if (accelMeasurement<N, S>(params_, coeffs_.chain, x_, accel_xy, accel_ok, meas_n_)) {
+        if (fuse<N>(meas_n_, UpdateKind::kAccel)) status_ |= kStatusAccelUsed;
+      } else {
+        status_ |= kStatusUpdateRejected;
+        ++counters_.rejected_updates;
+      }
+    }
+    if (ss.mag_model != MagModel::kNone) {
+      for (int i = 0; i < N; ++i) updateMagLink(s, i);
+    }
+  }
+
+  // The one shared measurement update, Joseph form with a symmetrised P. Rejects (returns
+  // false, counts, leaves the state untouched) a non-finite input or an innovation covariance
+  // that is not positive definite.
+  template <int M>
+  bool fuse(const Measurement<S, M, kDim>& m, UpdateKind kind) {
+    if (!allFinite(m.y) || !allFinite(m.R) || !allFinite(m.H)) return reject();
+    const Mat<S, kDim, M> pht = P_ * m.H.transpose();  // P H^T
+    Mat<S, M, M> s_mat = m.H * pht + m.R;               // S = H P H^T + R
+    s_mat = S(0.5) * (s_mat + s_mat.transpose()).eval();
+    Mat<S, M, M> l = s_mat;
+    if (!choleskyInPlace<S, M>(l)) return reject();
+    Mat<S, M, kDim> kt = pht.transpose();  // K^T = S^{-1} H P
+    choleskySolveInPlace<S, M, kDim>(l, kt);
+    Mat<S, M, 1> siy = m.y;
+    choleskySolveInPlace<S, M, 1>(l, siy);
+    nis_[int(kind)] += m.y.dot(siy.col(0));  // y^T S^{-1} y, summed over this step's updates
+    nis_dim_[int(kind)] += countRows(m);
+    x_ += kt.transpose() * m.y;  // x += K y
+    // P = (I - K H) P (I - K H)^T + K R K^T
+    ikh_ = -kt.transpose() * m.H;
+    ikh_.diagonal().array() += S(1);
+    tmp_ = ikh_ * P_;
+    P_ = tmp_ * ikh_.transpose();
+    P_ += kt.transpose() * m.R * kt;
+    P_ = S(0.5) * (P_ + P_.transpose()).eval();
+    clampJoints();
+    checkHealth();
+    return true;
+  }
+
+  // Accessors.
+  const StateVec& x() const { return x_; }
+  const StateCov& P() const { return P_; }
+  const Params<N, S>& params() const { return params_; }
+  std::uint32_t status() const { return status_; }
+  const Counters& counters() const { return counters_; }
+  const MagReference<N, S>& magReference(int link) const { return mag_ref_[link]; }
+  // Normalised innovation squared of the last step's updates of a kind, and its degrees of
+  // freedom (0 if that update did not run).
+  S nis(UpdateKind k) const { return nis_[int(k)]; }
+  int nisDof(UpdateKind k) const { return nis_dim_[int(k)]; }
+  void clearNis() {
+    for (int k = 0; k < int(UpdateKind::kCount); ++k) {
+      nis_[k] = S(0);
+      nis_dim_[k] = 0;
+    }
+  }
+  Vec<S, N> absoluteAngles() const { return cumulative<N, S>(Vec<S, N>(x_.template head<N>())); }
+
+ private:
+  static S sq(S v) { return v * v; }
+  template <int M>
+  static int countRows(const Measurement<S, M, kDim>& m) {
+    int n = 0;
+    for (int i = 0; i < M; ++i)
+      if (!m.H.row(i).isZero(S(0))) ++n;
+    return n;
+  }
+  static bool any(const std::array<bool, N>& a) {
+    for (bool b : a)
+      if (b) return true;
+    return false;
+  }
+
+  // A sensor takes part if it has a fresh sample, all components are finite (else flagged and
+  // counted) and none is within the saturation margin of its range (else flagged and counted).
+  bool usable(bool fresh, const Vec3<S>& v, S limit) {
+    if (!fresh) return false;
+    if (!allFinite(v)) {
+      status_ |= kStatusInputNonFinite;
+      ++counters_.nonfinite_inputs;
+      return false;
+    }
+    if (v.cwiseAbs().maxCoeff() >= limit) {
+      status_ |= kStatusSaturated;
+      ++counters_.saturated;
+      return false;
+    }
+    return true;
+  }
+
+  bool reject() {
+    status_ |= kStatusUpdateRejected;
+    ++counters_.rejected_updates;
+    return false;
+  }
+
+  // In-plane magnetometer reading of link i in its link frame, with its variance, from the
+  // configured source. Returns false if the reading is not there or not usable.
+  bool magReading(const Sample<N, S>& s, int i, Vec2<S>& z_link, S& var) {
+    const bool single = params_.sensors.mag_source == MagSource::kSingle;
+    const bool fresh = single ? (s.flags[i] & kSampleMagA)
+                              : ((s.flags[i] & kSampleMagA) && (s.flags[i] & kSampleMagB));
+    if (!fresh) return false;
+    const S inf = std::numeric_limits<S>::infinity();
+    if (!usable(true, s.mag_a_uT[i], inf)) return false;
+    if (!single && !usable(true, s.mag_b_uT[i], inf)) return false;
+    if (single) {
+      z_link = (params_.mag_a[i].R_link_sensor * s.mag_a_uT[i]).template head<2>();
+      var = coeffs_.mag_var_a_uT2;
+      return true;
+    }
+    const CoupledPairResult<S> pr =
+        coupledPair<S>(s.mag_a_uT[i].template head<2>(), s.mag_b_uT[i].template head<2>(),
+                       coeffs_.mag_var_a_uT2, coeffs_.mag_var_b_uT2);
+    z_link = coeffs_.R_link_mag_a[i] * pr.field_a;
+    var = pr.field_var_uT2;
+    return true;
+  }
+
+  void updateMagLink(const Sample<N, S>& s, int i) {
+    Vec2<S> z;
+    S var;
+    if (!magReading(s, i, z, var)) return;
+    const MagModel model = params_.sensors.mag_model;
+    MagReference<N, S>& ref = mag_ref_[i];
+    if (!ref.valid) {  // first reading: take the reference, nothing to compare with yet
+      captureReference(i, z, var);
+      status_ |= kStatusMagSkipped | kStatusMagRefCaptured;
+      return;
+    }
+    // Disturbance gate on the field norm.
+    const S ref_norm = ref.z_uT.norm();
+    const bool disturbed =
+        ref_norm > S(0) && std::fabs(z.norm() - ref_norm) > params_.mag_norm_tolerance * ref_norm;
+    S var_used = var;
+    if (disturbed) {
+      status_ |= kStatusMagDisturbed;
+      ++counters_.mag_gated;
+      if (params_.mag_gate_action == GateAction::kSkip) {
+        status_ |= kStatusMagSkipped;
+        return;  // previous-step: keep the old reference and clone
+      }
+      var_used *= params_.mag_gate_inflation;
+    }
+    magMeasurement<N, S>(x_, i, model, z, var_used, ref.z_uT,
+                         disturbed ? ref.var_uT2 * params_.mag_gate_inflation : ref.var_uT2,
+                         meas_2_);
+    if (fuse<2>(meas_2_, UpdateKind::kMag)) status_ |= kStatusMagUsed;
+    if (model == MagModel::kPreviousStep && !disturbed) captureReference(i, z, var);
+  }
+
+  // Initial reference: m_W = R(theta_hat) z. Previous step: z_prev = z and clone phi_i = theta_i,
+  // i.e. x' = J x with row clone(i) of J = [1 .. 1 (j <= i) 0 ..], P' = J P J^T.
+  void captureReference(int i, const Vec2<S>& z, S var) {
+    MagReference<N, S>& ref = mag_ref_[i];
+    S theta = S(0);
+    for (int j = 0; j <= i; ++j) theta += x_(Layout::angle(j));
+    if (params_.sensors.mag_model == MagModel::kInitialReference) {
+      ref.z_uT = rot2<S>(theta) * z;
+      ref.var_uT2 = var;
+    } else {
+      ref.z_uT = z;
+      ref.var_uT2 = var;
+      const int c = Layout::clone(i);
+      Vec<S, kDim> row = Vec<S, kDim>::Zero();  // c_i^T P
+      for (int j = 0; j <= i; ++j) row += P_.row(Layout::angle(j)).transpose();
+      S pcc = S(0);
+      for (int j = 0; j <= i; ++j) pcc += row(Layout::angle(j));
+      P_.row(c) = row.transpose();
+      P_.col(c) = row;
+      P_(c, c) = pcc;
+      x_(c) = theta;
+    }
+    ref.valid = true;
+  }
+
+  void zeroRowCol(int k) {
+    P_.row(k).setZero();
+    P_.col(k).setZero();
+  }
+
+  void clampJoints() {
+    if (!params_.sensors.clamp_joint_limits) return;
+    for (int i = 0; i < N; ++i) {
+      S& q = x_(Layout::angle(i));
+      const S lo = params_.links[i].q_min_rad, hi = params_.links[i].q_max_rad;
+      if (q < lo || q > hi) {
+        q = (q < lo) ? lo : hi;
+        status_ |= kStatusClamped;
+        ++counters_.clamps;
+      }
+    }
+  }
+
+  // Divergence guard: non-finite x or P, a negative variance, or one above max_variance resets
+  // the filter to its documented prior (biases kept when finite). Never a NaN out.
+  void checkHealth() {
+    bool bad = !allFinite(x_) || !allFinite(P_);
+    for (int k = 0; !bad && k < kDim; ++k)
+      bad = P_(k, k) < S(0) || P_(k, k) > params_.max_variance;
+    if (bad) guardReset();
+  }
+
+  void guardReset() {
+    status_ |= kStatusReset;
+    ++counters_.resets;
+    reset(true);
+  }
+
+  Params<N, S> params_{};
+  Coefficients<N, S> coeffs_{};
+  StateVec x_ = StateVec::Zero();
+  StateCov P_ = StateCov::Zero();
+  std::array<MagReference<N, S>, N> mag_ref_{};
+  std::uint32_t status_ = 0;
+  Counters counters_{};
+  S nis_[int(UpdateKind::kCount)] = {};
+  int nis_dim_[int(UpdateKind::kCount)] = {};
+  // Scratch kept as members: MCU stacks are small.
+  Rk4Result<N, S> rk4_{};
+  Measurement<S, N, kDim> meas_n_{};
+  Measurement<S, 2, kDim> meas_2_{};
+  StateCov ikh_ = StateCov::Zero();
+  StateCov tmp_ = StateCov::Zero();
+};
+
+}  // namespace linkfuse::est

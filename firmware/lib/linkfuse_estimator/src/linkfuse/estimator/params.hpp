@@ -1,0 +1,148 @@
+// Tuning and configuration (Params), kept apart from what changes (State, in ekf.hpp) and from
+// what is derived once (Coefficients, in ekf.hpp). Defaults describe the thesis's two-link sled rig
+// (Table 6.1: l = 0.25 m, m = 0.5 kg, q0 = [-pi/2, 0]) with BNO055 + 2x LIS3MDL per link.
+#pragma once
+
+#include <array>
+#include <cmath>
+
+#include "types.hpp"
+
+namespace linkfuse::est {
+
+enum class MagModel : unsigned char {
+  kNone = 0,          // no magnetometer update
+  kInitialReference,  // conventional: h = R(theta_k)^T m_W, m_W from a calibration or first reading
+  kPreviousStep,      // thesis ch. 5: h = R(theta_k)^T R(phi) z_prev, phi a stochastic clone
+};
+
+enum class MagSource : unsigned char {
+  kSingle = 0,   // one magnetometer per link (mag_a)
+  kCoupledPair,  // two oppositely facing magnetometers, common-mode offset removed
+};
+
+enum class GateAction : unsigned char { kInflate = 0, kSkip };
+
+// Uniform-rod defaults: centre of mass at l/2, inertia m l^2 / 12 about it.
+template <typename S>
+struct LinkParams {
+  S length_m = S(0.25);
+  S mass_kg = S(0.5);
+  S com_m = S(0.125);                        // from the proximal joint, along the link
+  S inertia_kg_m2 = S(0.5 * 0.25 * 0.25 / 12);  // about the centre of mass, z axis
+  S damping_N_m_s = S(0);                    // viscous joint friction (joint i), N m s/rad
+  S q_min_rad = S(-M_PI);                    // joint limits, used when clamping is enabled
+  S q_max_rad = S(M_PI);
+  S q0_rad = S(0);                           // prior / reset angle
+};
+
+// Where a sensor sits: rotation from its own axes to the link frame, and its position in the
+// link frame (x along the link from the proximal joint, y in the plane).
+template <typename S>
+struct SensorMount {
+  Mat3<S> R_link_sensor = Mat3<S>::Identity();
+  Vec2<S> pos_link_m = Vec2<S>::Zero();
+};
+
+// Which measurements a run uses. The thesis's baselines are presets of this (see presets below).
+struct SensorSet {
+  bool gyro = true;
+  bool accel = true;  // centripetal (dynamic measurement fusion) model
+  MagModel mag_model = MagModel::kPreviousStep;
+  MagSource mag_source = MagSource::kCoupledPair;
+  bool estimate_gyro_bias = true;
+  bool clamp_joint_limits = true;
+};
+
+template <int N, typename S>
+struct Params {
+  std::array<LinkParams<S>, N> links{};
+  std::array<SensorMount<S>, N> imu{};    // accelerometer + gyroscope (BNO055)
+  std::array<SensorMount<S>, N> mag_a{};  // magnetometer A (or the single one)
+  std::array<SensorMount<S>, N> mag_b{};  // magnetometer B, 180 deg about z from A
+  SensorSet sensors{};
+
+  // Measurement noise, one standard deviation per axis and per sample (white, isotropic).
+  // BNO055 datasheet (BST-BNO055-DS000 rev 1.8, Table 3-4 and 3-5): gyro noise density
+  // 0.014 deg/s/sqrt(Hz) -> ~0.3 deg/s at 523 Hz bandwidth; accel noise density 150 ug/sqrt(Hz)
+  // -> ~4.7 mg at 1 kHz bandwidth. LIS3MDL (DocID024204 rev 6, Table 3): RMS noise ~3.2 mgauss
+  // (0.32 uT) at +-4 gauss in UHP mode; FAST_ODR runs in low-power mode, so default to 0.6 uT.
+  S gyro_noise_rad_s = S(0.3 * M_PI / 180.0);
+  S accel_noise_m_s2 = S(0.047);
+  S mag_noise_uT = S(0.6);     // mag_a or the single magnetometer
+  S mag_b_noise_uT = S(0.6);   // mag_b
+  S mag_ref_noise_uT = S(0.2); // error of the initial reference (averaged or calibrated)
+
+  // Sensor ranges (BNO055: accel +-16 g, gyro +-2000 deg/s). A component within
+  // saturation_margin of the range is treated as saturated and kept out of the update.
+  S gyro_range_rad_s = S(2000.0 * M_PI / 180.0);
+  S accel_range_m_s2 = S(16.0 * 9.80665);
+  S saturation_margin = S(0.02);
+
+  // Process noise. The model cannot know the stopper impact or the joint-stop hits, so the
+  // torque noise w (continuous, white) must cover them. PSD in (N m)^2 s per joint.
+  S torque_psd_N2m2s = S(2e-3);
+  S gyro_bias_rw_rad_s_sqrt_s = S(1e-4);  // bias random walk
+
+  // Prior / reset covariance.
+  S sigma0_angle_rad = S(5.0 * M_PI / 180.0);
+  S sigma0_rate_rad_s = S(0.05);
+  S sigma0_gyro_bias_rad_s = S(1.0 * M_PI / 180.0);  // BNO055 zero-rate offset is +-1 deg/s
+
+  // Magnetic disturbance gating: relative deviation of |z| from the reference norm.
+  S mag_norm_tolerance = S(0.15);
+  GateAction mag_gate_action = GateAction::kInflate;
+  S mag_gate_inflation = S(100);
+
+  // Divergence guard: any state variance above this (or non-finite) resets the filter.
+  S max_variance = S(1e6);
+};
+
+// Baselines of ../shared/docs/estimator.md as switches on one filter.
+inline SensorSet conventionalSensorSet() {
+  SensorSet s;
+  s.gyro = true;
+  s.accel = false;
+  s.mag_model = MagModel::kInitialReference;
+  s.mag_source = MagSource::kSingle;
+  return s;
+}
+inline SensorSet dmfSensorSet() {
+  SensorSet s = conventionalSensorSet();
+  s.accel = true;
+  return s;
+}
+inline SensorSet proposedSensorSet() {
+  SensorSet s;
+  s.gyro = true;
+  s.accel = true;
+  s.mag_model = MagModel::kPreviousStep;
+  s.mag_source = MagSource::kCoupledPair;
+  return s;
+}
+
+// The thesis rig for N links: every link 0.25 m / 0.5 kg, IMU at the distal end of its link
+// (so IMU i-1 sits on joint i), both magnetometers beside it, B turned 180 deg about z.
+// Link 1 starts at -pi/2 (pointing across the rail), the others straight.
+template <int N, typename S>
+Params<N, S> sledRigParams() {
+  Params<N, S> p;
+  Mat3<S> rz_pi = Mat3<S>::Identity();
+  rz_pi(0, 0) = S(-1);
+  rz_pi(1, 1) = S(-1);
+  for (int i = 0; i < N; ++i) {
+    p.links[i].q0_rad = (i == 0) ? S(-M_PI / 2) : S(0);
+    // The rig's joints are limited to a quarter turn (thesis 6.1.1). Both start against the
+    // stop that holds them while the platform accelerates; after impact they swing forward (+).
+    p.links[i].q_min_rad = p.links[i].q0_rad;
+    p.links[i].q_max_rad = p.links[i].q0_rad + S(M_PI / 2);
+    const S l = p.links[i].length_m;
+    p.imu[i].pos_link_m << l, S(0);
+    p.mag_a[i].pos_link_m << l - S(0.02), S(0.01);
+    p.mag_b[i].pos_link_m << l - S(0.02), S(-0.01);
+    p.mag_b[i].R_link_sensor = rz_pi;
+  }
+  return p;
+}
+
+}  // namespace linkfuse::est

@@ -1,0 +1,52 @@
+// Fixed-size aliases used by the estimator. Everything is sized at compile time: no heap.
+#pragma once
+
+#include <Eigen/Core>
+
+namespace linkfuse::est {
+
+template <typename S, int R, int C>
+using Mat = Eigen::Matrix<S, R, C>;
+template <typename S, int R>
+using Vec = Eigen::Matrix<S, R, 1>;
+template <typename S>
+using Vec2 = Eigen::Matrix<S, 2, 1>;
+template <typename S>
+using Vec3 = Eigen::Matrix<S, 3, 1>;
+template <typename S>
+using Mat2 = Eigen::Matrix<S, 2, 2>;
+template <typename S>
+using Mat3 = Eigen::Matrix<S, 3, 3>;
+
+// 2D rotation R(theta): maps link-frame components to world-frame components.
+template <typename S>
+inline Mat2<S> rot2(S theta_rad) {
+  using std::cos;
+  using std::sin;
+  const S c = cos(theta_rad), s = sin(theta_rad);
+  Mat2<S> r;
+  r << c, -s, s, c;
+  return r;
+}
+
+// d/dtheta of R(theta)^T, i.e. of the world-to-link rotation.
+template <typename S>
+inline Mat2<S> drot2T(S theta_rad) {
+  using std::cos;
+  using std::sin;
+  const S c = cos(theta_rad), s = sin(theta_rad);
+  Mat2<S> r;
+  r << -s, c, -c, -s;
+  return r;
+}
+
+// Wraps an angle to (-pi, pi].
+template <typename S>
+inline S wrapPi(S a_rad) {
+  using std::atan2;
+  using std::cos;
+  using std::sin;
+  return atan2(sin(a_rad), cos(a_rad));
+}
+
+}  // namespace linkfuse::est

@@ -1,0 +1,441 @@
+// Filter behaviour on synthetic data generated inside the test from the process model and the
+// sensor models with known noise (support/synthetic.hpp).
+// Conventions: N = 2 thesis rig geometry, 1 kHz samples, SI units; state [q, qd, b_g, phi].
+// What this proves:
+//   - consistency: average NEES over Monte Carlo runs and average NIS of every update stay
+//     within their 95% chi-square bounds (initial and previous-step magnetometer references);
+//   - the accelerometers alone recover the rate magnitude but not its sign; the gyro fixes it;
+//   - the coupled pair removes an injected common offset that ruins a single magnetometer, and
+//     does not remove a differential one;
+//   - gyro biases are learned; joint clamping, disturbance gating and cloning do what they say;
+//   - the baselines are one filter with different switches; float and double agree.
+#include <doctest/doctest.h>
+
+#include <random>
+
+#include "../support/synthetic.hpp"
+
+using namespace linkfuse::est;
+using namespace linkfuse::test;
+
+namespace {
+
+constexpr int kN = 2;
+using Ekf = PlanarEkf<kN, double>;
+using L = StateLayout<kN>;
+
+Params<kN, double> testParams(SensorSet ss) {
+  auto p = sledRigParams<kN, double>();
+  p.sensors = ss;
+  p.sensors.clamp_joint_limits = false;  // the synthetic truth is free motion
+  return p;
+}
+
+struct Consistency {
+  double anees_mean = 0, nees_lo = 0, nees_hi = 0, frac_in = 0;
+  double anis_mean[3] = {0, 0, 0}, nis_lo[3] = {0, 0, 0}, nis_hi[3] = {0, 0, 0};
+  double nis_dof[3] = {0, 0, 0};
+};
+
+// Monte Carlo: runs x steps, NEES on [q, qd, b_g] (n = 6) every 10th step after the first 0.1 s.
+Consistency monteCarlo(SensorSet ss, int runs, int steps, unsigned seed) {
+  const double dt = 1e-3;
+  const auto p = testParams(ss);
+  ChainCoefficients<kN, double> cf;
+  cf.setup(p);
+  constexpr int kNees = 3 * kN;
+  const int first = 100, every = 10;
+  const int n_eval = (steps - first) / every;
+  std::vector<double> nees(n_eval, 0.0);
+  double nis_sum[3] = {0, 0, 0}, nis_dof[3] = {0, 0, 0};
+  bool truth_ok = true, p_pd = true;  // checked once at the end: doctest prints every assertion
+  for (int r = 0; r < runs; ++r) {
+    std::mt19937 rng(seed + 1000u * r);
+    Ekf ekf;
+    ekf.setup(p);
+    // The filter knows a swing started at 4 rad/s; the truth is drawn around that from the prior.
+    Ekf::StateVec xm = ekf.x();
+    xm(L::rate(0)) += 4.0;
+    ekf.setMean(xm);
+    Truth<kN> t;
+    const Eigen::Matrix<double, 2 * kN, 2 * kN> p0 = ekf.P().topLeftCorner<2 * kN, 2 * kN>();
+    t.z = xm.head<2 * kN>() + drawGaussian<2 * kN>(rng, p0);
+    const Eigen::Matrix<double, kN, kN> pb = ekf.P().block<kN, kN>(L::kGyroBias, L::kGyroBias);
+    t.bias = drawGaussian<kN>(rng, pb);
+    SensorTruthOptions o;
+    for (int i = 0; i < kN; ++i) ekf.setMagReference(i, o.field_world_uT, 0.0);
+    Sample<kN, double> s;
+    for (int k = 0; k < steps; ++k) {
+      truth_ok = truthStep<kN>(p, cf, t, dt, rng) && truth_ok;
+      s = makeSample<kN>(p, cf, t, rng, o);
+      ekf.step(s, dt);
+      for (int u = 0; u < 3; ++u) {
+        nis_sum[u] += ekf.nis(UpdateKind(u));
+        nis_dof[u] += ekf.nisDof(UpdateKind(u));
+      }
+      if (k >= first && (k - first) % every == 0 && (k - first) / every < n_eval) {
+        Eigen::Matrix<double, kNees, 1> e;
+        e << t.z, t.bias;
+        e -= ekf.x().head<kNees>();
+        Eigen::Matrix<double, kNees, kNees> pl = ekf.P().topLeftCorner<kNees, kNees>();
+        p_pd = choleskyInPlace<double, kNees>(pl) && p_pd;
+        Eigen::Matrix<double, kNees, 1> sol = e;
+        choleskySolveInPlace<double, kNees, 1>(pl, sol);
+        nees[(k - first) / every] += e.dot(sol);
+      }
+    }
+  }
+  REQUIRE(truth_ok);
+  REQUIRE(p_pd);
+  Consistency c;
+  c.nees_lo = chi2Quantile(runs * kNees, -1.96) / runs;
+  c.nees_hi = chi2Quantile(runs * kNees, 1.96) / runs;
+  int inside = 0;
+  for (double v : nees) {
+    const double a = v / runs;
+    c.anees_mean += a / n_eval;
+    inside += (a >= c.nees_lo && a <= c.nees_hi);
+  }
+  c.frac_in = double(inside) / n_eval;
+  for (int u = 0; u < 3; ++u) {
+    if (nis_dof[u] == 0) continue;
+    const double per_step_dof = nis_dof[u] / (double(runs) * steps);
+    c.nis_dof[u] = per_step_dof;
+    c.anis_mean[u] = nis_sum[u] / (double(runs) * steps);
+    c.nis_lo[u] = chi2Quantile(runs * per_step_dof, -1.96) / runs;
+    c.nis_hi[u] = chi2Quantile(runs * per_step_dof, 1.96) / runs;
+  }
+  return c;
+}
+
+void checkConsistency(const Consistency& c) {
+  MESSAGE("ANEES " << c.anees_mean << " in [" << c.nees_lo << ", " << c.nees_hi << "], "
+                   << c.frac_in * 100 << "% of steps inside; ANIS gyro " << c.anis_mean[0]
+                   << "/" << c.nis_dof[0] << " accel " << c.anis_mean[1] << "/" << c.nis_dof[1]
+                   << " mag " << c.anis_mean[2] << "/" << c.nis_dof[2]);
+  INFO("ANEES " << c.anees_mean << " (n = 6, 95% band " << c.nees_lo << " .. " << c.nees_hi
+                << "), fraction of steps inside " << c.frac_in);
+  CHECK(c.anees_mean > c.nees_lo);
+  CHECK(c.anees_mean < c.nees_hi);
+  CHECK(c.frac_in > 0.85);
+  const char* names[3] = {"gyro", "accel", "mag"};
+  for (int u = 0; u < 3; ++u) {
+    if (c.nis_dof[u] == 0) continue;
+    INFO(names[u] << " ANIS " << c.anis_mean[u] << " (dof " << c.nis_dof[u] << ", 95% band "
+                  << c.nis_lo[u] << " .. " << c.nis_hi[u] << ")");
+    CHECK(c.anis_mean[u] > c.nis_lo[u]);
+    CHECK(c.anis_mean[u] < c.nis_hi[u]);
+  }
+}
+
+// Runs a filter on a deterministic swing (noise-free free dynamics from z0) with the given
+// sample options, returns the RMS error of the absolute angles over the run (rad).
+double rmsAngleError(Params<kN, double> p, const Eigen::Vector4d& z0, const Eigen::Vector4d& xhat0,
+                     const SensorTruthOptions& o, int steps, unsigned seed, Ekf* out = nullptr) {
+  ChainCoefficients<kN, double> cf;
+  cf.setup(p);
+  Ekf ekf;
+  ekf.setup(p);
+  Ekf::StateVec xm = ekf.x();
+  xm.head<4>() = xhat0;
+  ekf.setMean(xm);
+  Truth<kN> t;
+  t.z = z0;
+  t.bias.setZero();
+  std::mt19937 rng(seed);
+  double se = 0;
+  auto pq = p;
+  pq.torque_psd_N2m2s = 0;  // deterministic truth
+  for (int k = 0; k < steps; ++k) {
+    truthStep<kN>(pq, cf, t, 1e-3, rng);
+    ekf.step(makeSample<kN>(p, cf, t, rng, o), 1e-3);
+    const Eigen::Vector2d th_true = cumulative<kN, double>(Eigen::Vector2d(t.z.head<2>()));
+    se += (ekf.absoluteAngles() - th_true).squaredNorm() / kN;
+  }
+  if (out) *out = ekf;
+  return std::sqrt(se / steps);
+}
+
+}  // namespace
+
+TEST_CASE("consistency: NEES and NIS within 95% bounds, gyro + DMF + magnetometer (initial ref)") {
+  SensorSet ss = dmfSensorSet();
+  ss.estimate_gyro_bias = true;
+  checkConsistency(monteCarlo(ss, 25, 2000, 100));
+}
+
+TEST_CASE("consistency: NEES and NIS within 95% bounds, gyro + DMF, no magnetometer") {
+  SensorSet ss = dmfSensorSet();
+  ss.mag_model = MagModel::kNone;
+  checkConsistency(monteCarlo(ss, 25, 2000, 200));
+}
+
+TEST_CASE("consistency: NEES and NIS within 95% bounds, previous-step reference, coupled pair") {
+  checkConsistency(monteCarlo(proposedSensorSet(), 25, 2000, 300));
+}
+
+TEST_CASE("accelerometers alone recover the rate magnitude, not its sign; the gyro fixes it") {
+  // N = 1 isolates the physics: with accelerometers only, a_x = -l omega^2 observes |omega|.
+  // (For N >= 2 without gyro or magnetometer the relative angles are unobservable too, and row i
+  // of the DMF model mixes q_i with omega_i, so the rate is not identifiable on its own.)
+  SensorSet acc_only;
+  acc_only.gyro = false;
+  acc_only.accel = true;
+  acc_only.mag_model = MagModel::kNone;
+  acc_only.estimate_gyro_bias = false;
+  acc_only.clamp_joint_limits = false;
+  auto run1 = [&](SensorSet ss, double w0_hat) {
+    auto p = sledRigParams<1, double>();
+    p.sensors = ss;
+    p.sigma0_rate_rad_s = 5.0;
+    ChainCoefficients<1, double> cf;
+    cf.setup(p);
+    PlanarEkf<1, double> ekf;
+    ekf.setup(p);
+    auto xm = ekf.x();
+    xm(StateLayout<1>::rate(0)) = w0_hat;
+    ekf.setMean(xm);
+    Truth<1> t;
+    t.z << 0.0, 6.0;  // a single link spins at 6 rad/s
+    t.bias.setZero();
+    std::mt19937 rng(7);
+    SensorTruthOptions o;
+    o.mags = false;
+    for (int k = 0; k < 500; ++k) {
+      Rk4Result<1, double> r;
+      rk4Step<1, double>(cf, t.z, 1e-3, r);
+      t.z = r.z;
+      ekf.step(makeSample<1>(p, cf, t, rng, o), 1e-3);
+    }
+    return ekf.x()(StateLayout<1>::rate(0));
+  };
+  const double from_plus = run1(acc_only, 3.0), from_minus = run1(acc_only, -3.0);
+  // N = 2, accelerometers + gyro, started with the wrong sign on both links.
+  SensorSet with_gyro = acc_only;
+  with_gyro.gyro = true;
+  auto p2 = testParams(with_gyro);
+  p2.sigma0_rate_rad_s = 5.0;
+  Ekf ekf2;
+  const Eigen::Vector4d z0(-M_PI / 2, 0.0, 6.0, 0.0);  // the straight chain spinning rigidly
+  SensorTruthOptions o2;
+  o2.mags = false;
+  rmsAngleError(p2, z0, Eigen::Vector4d(z0(0), z0(1), -3.0, 0.0), o2, 500, 7, &ekf2);
+  const Eigen::Vector2d om2 = cumulative<kN, double>(Eigen::Vector2d(ekf2.x().segment<2>(L::kRate)));
+  INFO("true omega 6 | acc-only N=1 from +3: " << from_plus << ", from -3: " << from_minus
+                                               << " | N=2 acc+gyro from -3: " << om2.transpose());
+  CHECK(std::fabs(from_plus - 6.0) < 0.02 * 6.0);
+  CHECK(std::fabs(from_minus + 6.0) < 0.02 * 6.0);  // magnitude right, sign wrong
+  CHECK((om2 - Eigen::Vector2d(6, 6)).cwiseAbs().maxCoeff() < 0.01 * 6.0);
+}
+
+TEST_CASE("coupled pair removes a common magnetometer offset that a single magnetometer cannot") {
+  SensorSet single = conventionalSensorSet();
+  single.estimate_gyro_bias = false;
+  SensorSet pair = single;
+  pair.mag_source = MagSource::kCoupledPair;
+  const Eigen::Vector4d z0(-M_PI / 2, 0.0, 2.0, 1.0);
+  SensorTruthOptions clean, common, differential;
+  common.common_offset_uT = Eigen::Vector2d(25, -15);
+  differential.differential_offset_uT = Eigen::Vector2d(25, -15);
+  const double e_single_common = rmsAngleError(testParams(single), z0, z0, common, 2000, 1);
+  const double e_pair_clean = rmsAngleError(testParams(pair), z0, z0, clean, 2000, 1);
+  const double e_pair_common = rmsAngleError(testParams(pair), z0, z0, common, 2000, 1);
+  const double e_pair_diff = rmsAngleError(testParams(pair), z0, z0, differential, 2000, 1);
+  INFO("RMS angle error (deg): single+common " << e_single_common * 180 / M_PI << ", pair clean "
+                                               << e_pair_clean * 180 / M_PI << ", pair+common "
+                                               << e_pair_common * 180 / M_PI << ", pair+differential "
+                                               << e_pair_diff * 180 / M_PI);
+  CHECK(e_pair_common < 1.5 * e_pair_clean + 1e-4);  // cancelled
+  CHECK(e_single_common > 10 * e_pair_common);         // the single magnetometer is ruined
+  CHECK(e_pair_diff > 10 * e_pair_clean);              // a differential offset is not cancelled
+}
+
+TEST_CASE("gyro biases are learned with the magnetometer as angle reference") {
+  SensorSet ss = conventionalSensorSet();
+  auto p = testParams(ss);
+  ChainCoefficients<kN, double> cf;
+  cf.setup(p);
+  Ekf ekf;
+  ekf.setup(p);
+  std::mt19937 rng(5);
+  Truth<kN> t;
+  t.z << -M_PI / 2, 0.0, 0.5, -0.3;
+  t.bias << 0.015, -0.01;  // ~0.9 and 0.6 deg/s
+  Ekf::StateVec xm = ekf.x();
+  xm.head<4>() = t.z;
+  ekf.setMean(xm);
+  auto pq = p;
+  pq.torque_psd_N2m2s = 1e-5;
+  pq.gyro_bias_rw_rad_s_sqrt_s = 0;
+  for (int k = 0; k < 5000; ++k) {
+    truthStep<kN>(pq, cf, t, 1e-3, rng);
+    ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
+  }
+  const Eigen::Vector2d b_hat = ekf.x().segment<2>(L::kGyroBias);
+  INFO("bias true " << t.bias.transpose() << " estimated " << b_hat.transpose());
+  CHECK((b_hat - t.bias).cwiseAbs().maxCoeff() < 0.002);
+}
+
+TEST_CASE("joint clamping keeps angles inside configured limits and reports it") {
+  auto p = sledRigParams<kN, double>();
+  p.sensors = conventionalSensorSet();
+  p.sensors.mag_model = MagModel::kNone;
+  Ekf ekf;
+  ekf.setup(p);
+  Sample<kN, double> s;
+  for (int i = 0; i < kN; ++i) {
+    s.flags[i] = kSampleGyro;
+    s.gyro_rad_s[i] << 0, 0, -5.0;  // drives link 1 below its -pi/2 stop
+  }
+  bool flagged = false, inside = true;
+  for (int k = 0; k < 200; ++k) {
+    ekf.step(s, 1e-3);
+    flagged = flagged || (ekf.status() & kStatusClamped);
+    for (int i = 0; i < kN; ++i)
+      inside = inside && ekf.x()(L::angle(i)) >= p.links[i].q_min_rad &&
+               ekf.x()(L::angle(i)) <= p.links[i].q_max_rad;
+  }
+  CHECK(inside);
+  CHECK(flagged);
+  CHECK(ekf.counters().clamps > 0);
+}
+
+TEST_CASE("magnetic disturbance gate: norm check inflates or skips, and reports it") {
+  for (GateAction action : {GateAction::kInflate, GateAction::kSkip}) {
+    auto p = testParams(conventionalSensorSet());
+    p.mag_gate_action = action;
+    ChainCoefficients<kN, double> cf;
+    cf.setup(p);
+    Ekf ekf;
+    ekf.setup(p);
+    std::mt19937 rng(9);
+    Truth<kN> t;
+    t.z << -M_PI / 2, 0, 0, 0;
+    t.bias.setZero();
+    SensorTruthOptions o;
+    ekf.step(makeSample<kN>(p, cf, t, rng, o), 1e-3);  // takes the reference
+    CHECK((ekf.status() & kStatusMagRefCaptured));
+    ekf.step(makeSample<kN>(p, cf, t, rng, o), 1e-3);
+    CHECK((ekf.status() & kStatusMagUsed));
+    CHECK_FALSE((ekf.status() & kStatusMagDisturbed));
+    SensorTruthOptions strong = o;
+    strong.field_world_uT *= 1.5;  // +50% norm: a steel part next to the sensor
+    ekf.step(makeSample<kN>(p, cf, t, rng, strong), 1e-3);
+    CHECK((ekf.status() & kStatusMagDisturbed));
+    CHECK(ekf.counters().mag_gated == 2);  // both links
+    if (action == GateAction::kSkip) {
+      CHECK_FALSE((ekf.status() & kStatusMagUsed));
+      CHECK((ekf.status() & kStatusMagSkipped));
+    } else {
+      CHECK((ekf.status() & kStatusMagUsed));
+    }
+  }
+}
+
+TEST_CASE("previous-step reference clones the absolute angle with its covariance") {
+  auto p = testParams(proposedSensorSet());
+  ChainCoefficients<kN, double> cf;
+  cf.setup(p);
+  Ekf ekf;
+  ekf.setup(p);
+  std::mt19937 rng(10);
+  Truth<kN> t;
+  t.z << -M_PI / 2, 0.2, 1.0, 0.5;
+  t.bias.setZero();
+  for (int k = 0; k < 20; ++k) {
+    truthStep<kN>(p, cf, t, 1e-3, rng);
+    ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
+  }
+  const auto& x = ekf.x();
+  const auto& P = ekf.P();
+  CHECK(x(L::clone(0)) == doctest::Approx(x(L::angle(0))));
+  CHECK(x(L::clone(1)) == doctest::Approx(x(L::angle(0)) + x(L::angle(1))));
+  CHECK(P(L::clone(0), L::clone(0)) == doctest::Approx(P(0, 0)));
+  const double var_th2 = P(0, 0) + 2 * P(0, 1) + P(1, 1);
+  CHECK(P(L::clone(1), L::clone(1)) == doctest::Approx(var_th2));
+  CHECK(P(L::clone(1), L::rate(0)) == doctest::Approx(P(0, L::rate(0)) + P(1, L::rate(0))));
+  CHECK(ekf.magReference(0).valid);
+}
+
+TEST_CASE("baselines are one filter with different switches") {
+  const SensorSet sets[3] = {conventionalSensorSet(), dmfSensorSet(), proposedSensorSet()};
+  const std::uint32_t expect_accel[3] = {0, kStatusAccelUsed, kStatusAccelUsed};
+  for (int b = 0; b < 3; ++b) {
+    auto p = testParams(sets[b]);
+    ChainCoefficients<kN, double> cf;
+    cf.setup(p);
+    Ekf ekf;
+    ekf.setup(p);
+    std::mt19937 rng(11);
+    Truth<kN> t;
+    t.z << -M_PI / 2, 0.1, 2.0, 1.0;
+    t.bias.setZero();
+    std::uint32_t seen = 0;
+    for (int k = 0; k < 300; ++k) {
+      truthStep<kN>(p, cf, t, 1e-3, rng);
+      ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
+      seen |= ekf.status();
+    }
+    CHECK((seen & kStatusGyroUsed));
+    CHECK((seen & kStatusMagUsed));
+    CHECK((seen & kStatusAccelUsed) == expect_accel[b]);
+    CHECK(ekf.x().allFinite());
+  }
+}
+
+TEST_CASE("float and double builds agree on the same data") {
+  // Stated tolerance: absolute angles within 1e-3 rad and rates within 1e-2 rad/s over 2 s of a
+  // swing at 1 kHz with every update (proposed preset).
+  auto pd = testParams(proposedSensorSet());
+  ChainCoefficients<kN, double> cf;
+  cf.setup(pd);
+  PlanarEkf<kN, double> ed;
+  ed.setup(pd);
+  Params<kN, float> pf;
+  // Copy every parameter to float through the generic member-wise cast.
+  pf.sensors = pd.sensors;
+  for (int i = 0; i < kN; ++i) {
+    pf.links[i].length_m = float(pd.links[i].length_m);
+    pf.links[i].mass_kg = float(pd.links[i].mass_kg);
+    pf.links[i].com_m = float(pd.links[i].com_m);
+    pf.links[i].inertia_kg_m2 = float(pd.links[i].inertia_kg_m2);
+    pf.links[i].q0_rad = float(pd.links[i].q0_rad);
+    pf.links[i].q_min_rad = float(pd.links[i].q_min_rad);
+    pf.links[i].q_max_rad = float(pd.links[i].q_max_rad);
+    pf.imu[i].pos_link_m = pd.imu[i].pos_link_m.cast<float>();
+    pf.imu[i].R_link_sensor = pd.imu[i].R_link_sensor.cast<float>();
+    pf.mag_a[i].R_link_sensor = pd.mag_a[i].R_link_sensor.cast<float>();
+    pf.mag_b[i].R_link_sensor = pd.mag_b[i].R_link_sensor.cast<float>();
+  }
+  PlanarEkf<kN, float> ef;
+  ef.setup(pf);
+  std::mt19937 rng(12);
+  Truth<kN> t;
+  t.z << -M_PI / 2, 0.1, 5.0, 3.0;
+  t.bias.setZero();
+  double worst_angle = 0, worst_rate = 0;
+  for (int k = 0; k < 2000; ++k) {
+    truthStep<kN>(pd, cf, t, 1e-3, rng);
+    const auto s = makeSample<kN>(pd, cf, t, rng);
+    Sample<kN, float> sf;
+    for (int i = 0; i < kN; ++i) {
+      sf.gyro_rad_s[i] = s.gyro_rad_s[i].cast<float>();
+      sf.accel_m_s2[i] = s.accel_m_s2[i].cast<float>();
+      sf.mag_a_uT[i] = s.mag_a_uT[i].cast<float>();
+      sf.mag_b_uT[i] = s.mag_b_uT[i].cast<float>();
+      sf.flags[i] = s.flags[i];
+    }
+    ed.step(s, 1e-3);
+    ef.step(sf, 1e-3f);
+    const Eigen::Vector2d th_d = ed.absoluteAngles();
+    const Eigen::Vector2d th_f = ef.absoluteAngles().cast<double>();
+    worst_angle = std::max(worst_angle, (th_d - th_f).cwiseAbs().maxCoeff());
+    worst_rate = std::max(worst_rate, (ed.x().segment<2>(2) - ef.x().segment<2>(2).cast<double>())
+                                          .cwiseAbs()
+                                          .maxCoeff());
+  }
+  INFO("worst float-double difference: angle " << worst_angle << " rad, rate " << worst_rate << " rad/s");
+  CHECK(worst_angle < 1e-3);
+  CHECK(worst_rate < 1e-2);
+  CHECK(ef.counters().resets == 0);
+}
