@@ -202,7 +202,7 @@ class PlanarEkf {
     }
   }
 
-  // The one shared measurement update, Joseph form with a symmetrised P. Rejects (returns
+  // The one shared measurement update, Joseph form (expanded) with a symmetrised P. Rejects (returns
   // false, counts, leaves the state untouched) a non-finite input or an innovation covariance
   // that is not positive definite.
   template <int M>
@@ -220,12 +220,15 @@ class PlanarEkf {
     nis_[int(kind)] += m.y.dot(siy.col(0));  // y^T S^{-1} y, summed over this step's updates
     nis_dim_[int(kind)] += countRows(m);
     x_ += kt.transpose() * m.y;  // x += K y
-    // P = (I - K H) P (I - K H)^T + K R K^T
-    ikh_ = -kt.transpose() * m.H;
-    ikh_.diagonal().array() += S(1);
-    tmp_ = ikh_ * P_;
-    P_ = tmp_ * ikh_.transpose();
-    P_ += kt.transpose() * m.R * kt;
+    // Joseph form, expanded so it costs O(D^2 M) instead of O(D^3):
+    //   (I - K H) P (I - K H)^T + K R K^T = P - K (H P) - (P H^T) K^T + K S K^T,
+    // an identity for any gain K (it does not assume K optimal, as P - K H P does).
+    const Mat<S, kDim, M> k = kt.transpose();
+    const Mat<S, kDim, M> ks = k * s_mat;
+    tmp_.noalias() = ks * kt;             // K S K^T
+    tmp_.noalias() -= k * pht.transpose();  // - K H P
+    tmp_.noalias() -= pht * kt;           // - P H^T K^T
+    P_ += tmp_;
     P_ = S(0.5) * (P_ + P_.transpose()).eval();
     clampJoints();
     checkHealth();
@@ -390,7 +393,8 @@ class PlanarEkf {
   // Divergence guard: non-finite x or P, a negative variance, or one above max_variance resets
   // the filter to its documented prior (biases kept when finite). Never a NaN out.
   void checkHealth() {
-    bool bad = !allFinite(x_) || !allFinite(P_);
+    // A sum is finite iff every term is (a NaN or inf anywhere poisons it); one pass, vectorised.
+    bool bad = !std::isfinite(x_.sum()) || !std::isfinite(P_.sum());
     for (int k = 0; !bad && k < kDim; ++k)
       bad = P_(k, k) < S(0) || P_(k, k) > params_.max_variance;
     if (bad) guardReset();
@@ -415,7 +419,6 @@ class PlanarEkf {
   Rk4Result<N, S> rk4_{};
   Measurement<S, N, kDim> meas_n_{};
   Measurement<S, 2, kDim> meas_2_{};
-  StateCov ikh_ = StateCov::Zero();
   StateCov tmp_ = StateCov::Zero();
 };
 

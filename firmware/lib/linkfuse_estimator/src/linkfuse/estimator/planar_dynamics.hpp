@@ -132,11 +132,17 @@ inline void evalDynamics(const ChainCoefficients<N, S>& cf, const Vec<S, N>& q,
                          const Vec<S, N>& qd, bool want_jacobian, DynamicsEval<N, S>& out) {
   const Vec<S, N> th = cumulative<N, S>(q);
   const Vec<S, N> om = cumulative<N, S>(qd);
-  Mat<S, N, N> cth, sth;  // cos/sin(theta_a - theta_b)
+  // cos/sin(theta_a - theta_b) from N sines and cosines instead of N^2 (trig dominates on MCUs).
+  Vec<S, N> c1, s1;
+  for (int a = 0; a < N; ++a) {
+    c1(a) = std::cos(th(a));
+    s1(a) = std::sin(th(a));
+  }
+  Mat<S, N, N> cth, sth;
   for (int a = 0; a < N; ++a)
     for (int b = 0; b < N; ++b) {
-      cth(a, b) = std::cos(th(a) - th(b));
-      sth(a, b) = std::sin(th(a) - th(b));
+      cth(a, b) = c1(a) * c1(b) + s1(a) * s1(b);
+      sth(a, b) = s1(a) * c1(b) - c1(a) * s1(b);
     }
   Mat<S, N, N> mth = cf.mu.cwiseProduct(cth);
   Vec<S, N> g;  // G_a = sum_b mu_ab s_ab omega_b^2
