@@ -1,0 +1,64 @@
+# Shared environment of the project's scripts (sourced): Python venv with the project's tools,
+# and a PlatformIO that works here. Sets PY and PIO.
+#   LINKFUSE_VENV      venv folder (default: .venv in the checkout)
+#   LINKFUSE_OFFLINE   1: always prepare PlatformIO offline; 0: never; unset: when the registry
+#                      cannot be reached and ../shared/tools/pio-offline exists
+log() { echo "[linkfuse] $*" >&2; }
+
+PIO_VERSION=6.2.0
+VENV=${LINKFUSE_VENV:-$PWD/.venv}
+
+need_apt=()
+command -v g++ >/dev/null 2>&1 || need_apt+=(g++)
+[ -f /usr/include/eigen3/Eigen/Core ] || need_apt+=(libeigen3-dev)
+[ -f /usr/include/doctest/doctest.h ] || need_apt+=(doctest-dev)
+python3 -c "import venv, ensurepip" >/dev/null 2>&1 || need_apt+=(python3-venv)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ]; then
+    log "apt-get install ${need_apt[*]}"
+    apt-get update -qq >&2 && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >&2
+  else
+    log "please install: sudo apt-get install ${need_apt[*]}"
+  fi
+fi
+
+if [ ! -x "$VENV/bin/python" ]; then
+  log "creating $VENV"
+  python3 -m venv "$VENV"
+fi
+PY=$VENV/bin/python
+stamp=$VENV/.linkfuse-installed
+want="platformio==$PIO_VERSION"
+[ -f host/pyproject.toml ] && want="$want host"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want $(cat host/pyproject.toml 2>/dev/null | md5sum)" ]; then
+  log "pip install platformio==$PIO_VERSION${want#platformio==$PIO_VERSION}"
+  "$PY" -m pip install -q --upgrade pip >&2
+  "$PY" -m pip install -q "platformio==$PIO_VERSION" >&2
+  if [ -f host/pyproject.toml ]; then
+    "$PY" -m pip install -q -e "host[test]" >&2 || { log "pip install -e host failed"; exit 1; }
+  fi
+  echo "$want $(cat host/pyproject.toml 2>/dev/null | md5sum)" >"$stamp"
+fi
+PIO=$VENV/bin/pio
+
+registry_reachable() {
+  "$PY" - <<'PYEOF'
+import socket, sys
+import platformio
+for host in platformio.__registry_mirror_hosts__:
+    try:
+        socket.create_connection((host, 443), timeout=5).close()
+        sys.exit(0)
+    except OSError:
+        pass
+sys.exit(1)
+PYEOF
+}
+
+OFFLINE_TOOL=$PWD/../shared/tools/pio-offline
+if [ "${LINKFUSE_OFFLINE:-}" = 1 ] || { [ "${LINKFUSE_OFFLINE:-}" != 0 ] && [ -x "$OFFLINE_TOOL" ] && ! registry_reachable; }; then
+  log "PlatformIO registry not reachable: preparing PlatformIO offline ($OFFLINE_TOOL)"
+  eval "$(PIO_VERSION=$PIO_VERSION "$OFFLINE_TOOL")"
+  PIO=$PIO_OFFLINE_PIO
+fi
+export PY PIO
