@@ -1,0 +1,58 @@
+"""`linkfuse` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _bus_budget(args: argparse.Namespace) -> int:
+    from .protocol.budget import MAX_BUS_LOAD, BusConfig, bus_load, report
+
+    c = BusConfig(fd=not args.classic, nominal_bps=args.bitrate, data_bps=args.data_bitrate if not args.classic else args.bitrate,
+                  links=args.links, sample_rate_hz=args.rate, mag_fresh_fraction=args.mag_fraction,
+                  highg=args.highg, state_joints=args.joints if args.joints is not None else args.links,
+                  state_rate_hz=args.state_rate or args.rate, nodes=args.nodes or args.links,
+                  status_rate_hz=args.status_rate, sync_rate_hz=args.sync_rate or args.rate)
+    print(report(c))
+    return 0 if bus_load(c) <= MAX_BUS_LOAD else 3
+
+
+def _bench(args: argparse.Namespace) -> int:
+    if args.what == "protocol":
+        from .bench.protocol_bench import main as bench_main
+        return bench_main(frames=args.frames)
+    print(f"unknown benchmark {args.what}", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="linkfuse", description="linkfuse host tools")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    b = sub.add_parser("bus-budget", help="bus load of a rig configuration, from the DBC")
+    b.add_argument("--links", type=int, default=2, help="links streaming RAW (default 2)")
+    b.add_argument("--rate", type=float, default=1000, help="RAW samples per second per link (default 1000)")
+    b.add_argument("--classic", action="store_true", help="classic CAN (fragments) instead of CAN FD")
+    b.add_argument("--bitrate", type=int, default=1_000_000, help="nominal bit rate (default 1 Mbit/s)")
+    b.add_argument("--data-bitrate", type=int, default=5_000_000, help="FD data bit rate (default 5 Mbit/s)")
+    b.add_argument("--mag-fraction", type=float, default=1.0, help="classic: share of samples with fresh LIS3MDL")
+    b.add_argument("--highg", action="store_true", help="a high-g accelerometer on every link")
+    b.add_argument("--joints", type=int, default=None, help="joints in STATE (default: = links; 0 = none)")
+    b.add_argument("--state-rate", type=float, default=None, help="STATE rate (default: = --rate)")
+    b.add_argument("--nodes", type=int, default=None, help="nodes sending STATUS (default: one mount per link)")
+    b.add_argument("--status-rate", type=float, default=2, help="STATUS heartbeats per node per second")
+    b.add_argument("--sync-rate", type=float, default=None, help="SYNC rate (default: = --rate)")
+    b.set_defaults(func=_bus_budget)
+
+    be = sub.add_parser("bench", help="benchmarks that print what they measure")
+    be.add_argument("what", choices=["protocol"])
+    be.add_argument("--frames", type=int, default=1_000_000)
+    be.set_defaults(func=_bench)
+
+    args = ap.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

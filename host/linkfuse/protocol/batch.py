@@ -1,0 +1,187 @@
+"""Fast numpy decoding of recorded frames, derived from the DBC (no hand-written layouts).
+
+Frames are held column-wise (`Frames`): arrival time, id, length, FD flag and a (n, 64) byte
+matrix. For every message (and multiplexer value) the decoder derives from the DBC a numpy
+structured dtype over the 64-byte row for the byte-aligned 8/16/32-bit signals (a zero-copy view),
+and bit extraction for the others (flags, multiplexers, 12-bit counters). The result equals
+cantools' decode (tests/test_protocol.py proves it on the shared vectors and on random frames).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .dbc import Protocol, default_protocol
+
+FRAME_BYTES = 64
+
+
+@dataclass
+class Frames:
+    """Column-wise CAN frames. data rows are zero-padded to 64 bytes."""
+
+    t: np.ndarray
+    id: np.ndarray
+    length: np.ndarray
+    fd: np.ndarray
+    data: np.ndarray
+    error: np.ndarray = field(default=None)  # error frames (bool), if the source reports them
+
+    def __post_init__(self) -> None:
+        n = len(self.t)
+        if self.error is None:
+            self.error = np.zeros(n, dtype=bool)
+        if self.data.shape != (n, FRAME_BYTES) or self.data.dtype != np.uint8:
+            raise ValueError(f"data must be ({n}, {FRAME_BYTES}) uint8, got {self.data.shape} {self.data.dtype}")
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    @classmethod
+    def empty(cls, n: int = 0) -> Frames:
+        return cls(np.zeros(n), np.zeros(n, np.uint32), np.zeros(n, np.uint8), np.zeros(n, bool),
+                   np.zeros((n, FRAME_BYTES), np.uint8))
+
+    @classmethod
+    def from_messages(cls, msgs) -> Frames:
+        """From python-can Messages (timestamp, arbitration_id, dlc, is_fd, data, is_error_frame)."""
+        n = len(msgs)
+        f = cls.empty(n)
+        for i, m in enumerate(msgs):
+            f.t[i] = m.timestamp
+            f.id[i] = m.arbitration_id
+            k = len(m.data)
+            f.length[i] = k
+            f.fd[i] = m.is_fd
+            f.error[i] = m.is_error_frame
+            f.data[i, :k] = np.frombuffer(bytes(m.data), dtype=np.uint8)
+        return f
+
+    def select(self, mask: np.ndarray) -> Frames:
+        return Frames(self.t[mask], self.id[mask], self.length[mask], self.fd[mask], self.data[mask], self.error[mask])
+
+    @staticmethod
+    def concat(parts: list[Frames]) -> Frames:
+        if not parts:
+            return Frames.empty()
+        return Frames(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("t", "id", "length", "fd", "data", "error")))
+
+
+_NUMPY_INT = {(8, False): "u1", (8, True): "i1", (16, False): "<u2", (16, True): "<i2",
+              (32, False): "<u4", (32, True): "<i4"}
+
+
+@dataclass
+class _SignalPlan:
+    name: str
+    aligned: bool
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+
+
+class BatchDecoder:
+    """Vectorised decoding of whole recordings; one plan per message and multiplexer value."""
+
+    def __init__(self, protocol: Protocol | None = None) -> None:
+        self.protocol = protocol or default_protocol()
+        self._plans: dict[tuple[str, int | None], tuple[np.dtype, list[_SignalPlan]]] = {}
+        for m in self.protocol.messages:
+            muxer = next((s for s in m.signals if s.is_multiplexer), None)
+            if muxer is None:
+                self._plans[(m.name, None)] = self._plan(m.signals)
+            else:
+                values = sorted({i for s in m.signals if s.multiplexer_ids for i in s.multiplexer_ids})
+                for v in values:
+                    sigs = [s for s in m.signals if s.is_multiplexer or s.multiplexer_ids is None or v in s.multiplexer_ids]
+                    self._plans[(m.name, v)] = self._plan(sigs)
+
+    @staticmethod
+    def _plan(signals) -> tuple[np.dtype, list[_SignalPlan]]:
+        names, formats, offsets, plans = [], [], [], []
+        for s in signals:
+            if s.byte_order != "little_endian" or s.is_float:
+                raise ValueError(f"{s.name}: only little-endian integer signals are supported")
+            aligned = s.start % 8 == 0 and (s.length, s.is_signed) in _NUMPY_INT
+            if aligned:
+                names.append(s.name)
+                formats.append(_NUMPY_INT[(s.length, s.is_signed)])
+                offsets.append(s.start // 8)
+            plans.append(_SignalPlan(s.name, aligned, s.start, s.length, s.is_signed, float(s.scale), float(s.offset)))
+        dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": FRAME_BYTES})
+        return dtype, plans
+
+    def dtype(self, name: str, mux: int | None = None) -> np.dtype:
+        """The structured dtype (byte-aligned signals) derived from the DBC for a message/mux."""
+        return self._plans[(name, mux)][0]
+
+    def mux_values(self, name: str) -> list[int | None]:
+        return [v for (n, v) in self._plans if n == name]
+
+    @staticmethod
+    def _bits(data: np.ndarray, start: int, length: int, signed: bool) -> np.ndarray:
+        first, last = start // 8, (start + length - 1) // 8
+        acc = np.zeros(len(data), dtype=np.uint64)
+        for k, b in enumerate(range(first, last + 1)):
+            acc |= data[:, b].astype(np.uint64) << np.uint64(8 * k)
+        raw = (acc >> np.uint64(start % 8)) & np.uint64((1 << length) - 1)
+        if signed:
+            raw = raw.astype(np.int64)
+            raw = np.where(raw >= (1 << (length - 1)), raw - (1 << length), raw)
+        return raw.astype(np.int64)
+
+    def classify(self, frames: Frames) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(message index into protocol.messages or -1, node, link) per frame."""
+        ids = frames.id.astype(np.int64)
+        ok = (ids >= 0) & (ids < 2048)
+        idx = np.where(ok, ids, 0)
+        msg = np.where(ok, self.protocol.id_message[idx], -1)
+        return msg, self.protocol.id_node[idx], self.protocol.id_link[idx]
+
+    def valid_rows(self, frames: Frames, name: str, msg: np.ndarray | None = None) -> np.ndarray:
+        """Rows that are this message with the right length and frame format (mix-ups rejected)."""
+        m = self.protocol.by_name[name]
+        k = self.protocol.messages.index(m)
+        if msg is None:
+            msg = self.classify(frames)[0]
+        return (msg == k) & (frames.length >= m.length) & (frames.fd == bool(m.is_fd)) & ~frames.error
+
+    def decode_rows(self, data: np.ndarray, name: str, mux: int | None = None, scaled: bool = True) -> dict[str, np.ndarray]:
+        """Decodes rows already known to be `name` (with mux value `mux`): signal -> array."""
+        dtype, plans = self._plans[(name, mux)]
+        data = np.ascontiguousarray(data)
+        view = data.view(dtype).reshape(len(data)) if len(dtype.names or ()) else None
+        out = {}
+        for p in plans:
+            raw = view[p.name] if p.aligned else self._bits(data, p.start, p.length, p.signed)
+            if scaled and (p.scale != 1.0 or p.offset != 0.0):
+                out[p.name] = raw * p.scale + p.offset
+            else:
+                out[p.name] = np.asarray(raw)
+        return out
+
+    def decode(self, frames: Frames, name: str) -> dict[str, np.ndarray]:
+        """All valid frames of a plain message: signals plus t, node, link, and `row` (index)."""
+        msg, node, link = self.classify(frames)
+        rows = np.flatnonzero(self.valid_rows(frames, name, msg))
+        out = self.decode_rows(frames.data[rows], name)
+        out.update(t=frames.t[rows], node=node[rows], link=link[rows], row=rows)
+        return out
+
+    def decode_mux(self, frames: Frames, name: str) -> dict[int, dict[str, np.ndarray]]:
+        """A multiplexed message: mux value -> decoded signals (+ t, node, link, row)."""
+        msg, node, link = self.classify(frames)
+        rows = np.flatnonzero(self.valid_rows(frames, name, msg))
+        muxer = next(s for s in self.protocol.by_name[name].signals if s.is_multiplexer)
+        muxv = self._bits(frames.data[rows], muxer.start, muxer.length, muxer.is_signed)
+        out = {}
+        for v in self.mux_values(name):
+            sel = rows[muxv == v]
+            d = self.decode_rows(frames.data[sel], name, v)
+            d.update(t=frames.t[sel], node=node[sel], link=link[sel], row=sel)
+            out[v] = d
+        return out
