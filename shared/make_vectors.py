@@ -16,7 +16,9 @@ file does not only agree with the encoder that wrote it.
 
 from __future__ import annotations
 
+import argparse
 import random
+import sys
 from pathlib import Path
 
 import cantools
@@ -75,6 +77,9 @@ def frame_id(msg, node, link):
 
 
 def main():
+    ap = argparse.ArgumentParser(description="write (or --check) shared/protocol_vectors.txt")
+    ap.add_argument("--check", action="store_true", help="fail if the committed file differs")
+    args = ap.parse_args()
     db = cantools.database.load_file(str(DBC))
     rng = random.Random(20261213)
     lines = [
@@ -127,9 +132,16 @@ def main():
     emit(frag, 0x200 + 8 * 31 + 7, {"frag": 0, "seq12": 4095, "sample_time_us": 123456789,
                                    **{s.name: 1 for s in signals_for(frag, 0) if s.length == 1}},
          "RAW_FRAG header: seq12 at wrap, every flag set, node 31 link 7 (highest id)")
-    OUT.write_text("\n".join(lines) + "\n")
-    print(f"wrote {OUT.name}: {sum(1 for l in lines if not l.startswith('#'))} vectors")
+    text = "\n".join(lines) + "\n"
+    n = sum(1 for line in lines if not line.startswith("#"))
+    if args.check:
+        same = OUT.exists() and OUT.read_text() == text
+        print(f"make_vectors --check: {OUT.name} {'up to date' if same else 'DIFFERS from a fresh run'} ({n} vectors)")
+        return 0 if same else 1
+    OUT.write_text(text)
+    print(f"wrote {OUT.name}: {n} vectors")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
