@@ -1,0 +1,25 @@
+# The firmware's estimator core as a Python extension (linkfuse._core), built from the same
+# headers the MCU compiles (firmware/lib/linkfuse_estimator). Built by scikit-build-core.
+cmake_minimum_required(VERSION 3.18)
+project(linkfuse_core LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+find_package(Python 3.11 COMPONENTS Interpreter Development.Module REQUIRED)
+find_package(nanobind CONFIG REQUIRED)
+find_package(Eigen3 3.3 REQUIRED NO_MODULE)  # Debian: libeigen3-dev
+
+set(LINKFUSE_ESTIMATOR_DIR ${CMAKE_CURRENT_SOURCE_DIR}/../firmware/lib/linkfuse_estimator/src)
+if(NOT EXISTS ${LINKFUSE_ESTIMATOR_DIR}/linkfuse_estimator.hpp)
+  message(FATAL_ERROR "estimator headers not found at ${LINKFUSE_ESTIMATOR_DIR}: build from a linkfuse checkout")
+endif()
+
+nanobind_add_module(_core NB_STATIC src/core_binding.cpp)
+target_include_directories(_core PRIVATE ${LINKFUSE_ESTIMATOR_DIR})
+target_link_libraries(_core PRIVATE Eigen3::Eigen)
+target_compile_options(_core PRIVATE -O2 -Wall -Wextra)
+install(TARGETS _core LIBRARY DESTINATION linkfuse)

@@ -1,0 +1,363 @@
+// Python binding of the estimator core: the very headers the firmware compiles.
+//
+//   from linkfuse import _core
+//   p = _core.default_params(2)          # dict, the C++ defaults (sledRigParams)
+//   f = _core.PlanarEkf2(p)
+//   out = f.run_batch(gyro, accel, mag_a, mag_b, flags, dt)   # a whole recording in C++
+#include <nanobind/nanobind.h>
+#include <nanobind/ndarray.h>
+#include <nanobind/stl/string.h>
+
+#include <cstring>
+#include <stdexcept>
+#include <string>
+
+#include <linkfuse_estimator.hpp>
+
+namespace nb = nanobind;
+using namespace linkfuse::est;
+
+namespace {
+
+template <typename T>
+using Arr = nb::ndarray<T, nb::numpy, nb::c_contig, nb::device::cpu>;
+
+template <typename S>
+nb::dict mountToDict(const SensorMount<S>& m) {
+  nb::dict d;
+  nb::list r;
+  for (int i = 0; i < 3; ++i) {
+    nb::list row;
+    for (int j = 0; j < 3; ++j) row.append(double(m.R_link_sensor(i, j)));
+    r.append(row);
+  }
+  d["R_link_sensor"] = r;
+  nb::list p;
+  p.append(double(m.pos_link_m.x()));
+  p.append(double(m.pos_link_m.y()));
+  d["pos_link_m"] = p;
+  return d;
+}
+
+template <typename S>
+void mountFromDict(nb::handle h, SensorMount<S>& m) {
+  nb::dict d = nb::cast<nb::dict>(h);
+  if (d.contains("R_link_sensor")) {
+    nb::handle r = d["R_link_sensor"];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) m.R_link_sensor(i, j) = S(nb::cast<double>(r[i][j]));
+  }
+  if (d.contains("pos_link_m")) {
+    nb::handle p = d["pos_link_m"];
+    m.pos_link_m << S(nb::cast<double>(p[0])), S(nb::cast<double>(p[1]));
+  }
+}
+
+const char* magModelName(MagModel m) {
+  switch (m) {
+    case MagModel::kNone: return "none";
+    case MagModel::kInitialReference: return "initial";
+    default: return "previous";
+  }
+}
+
+// The scalar Params fields, once, for both directions.
+#define LF_SCALARS(X)                                                                         \
+  X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
+  X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
+  X(gyro_bias_rw_rad_s_sqrt_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance)
+#define LF_LINK_FIELDS(X) \
+  X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
+
+template <int N, typename S>
+nb::dict paramsToDict(const Params<N, S>& p) {
+  nb::dict d;
+  d["n_links"] = N;
+#define X(f) d[#f] = double(p.f);
+  LF_SCALARS(X)
+#undef X
+  d["mag_gate_action"] = p.mag_gate_action == GateAction::kSkip ? "skip" : "inflate";
+  nb::list links, imu, ma, mb;
+  for (int i = 0; i < N; ++i) {
+    nb::dict l;
+#define X(f) l[#f] = double(p.links[i].f);
+    LF_LINK_FIELDS(X)
+#undef X
+    links.append(l);
+    imu.append(mountToDict(p.imu[i]));
+    ma.append(mountToDict(p.mag_a[i]));
+    mb.append(mountToDict(p.mag_b[i]));
+  }
+  d["links"] = links;
+  d["imu"] = imu;
+  d["mag_a"] = ma;
+  d["mag_b"] = mb;
+  nb::dict s;
+  s["gyro"] = p.sensors.gyro;
+  s["accel"] = p.sensors.accel;
+  s["mag_model"] = magModelName(p.sensors.mag_model);
+  s["mag_source"] = p.sensors.mag_source == MagSource::kSingle ? "single" : "pair";
+  s["estimate_gyro_bias"] = p.sensors.estimate_gyro_bias;
+  s["clamp_joint_limits"] = p.sensors.clamp_joint_limits;
+  d["sensors"] = s;
+  return d;
+}
+
+template <int N, typename S>
+Params<N, S> paramsFromDict(const nb::dict& d) {
+  Params<N, S> p = sledRigParams<N, S>();
+  for (auto [k, v] : d) {
+    const std::string key = nb::cast<std::string>(k);
+    bool known = key == "n_links" || key == "links" || key == "imu" || key == "mag_a" || key == "mag_b" ||
+                 key == "sensors" || key == "mag_gate_action";
+#define X(f) if (key == #f) { p.f = S(nb::cast<double>(v)); known = true; }
+    LF_SCALARS(X)
+#undef X
+    if (!known) throw std::invalid_argument("unknown filter parameter '" + key + "'");
+  }
+  if (d.contains("n_links") && nb::cast<int>(d["n_links"]) != N)
+    throw std::invalid_argument("params are for " + std::to_string(nb::cast<int>(d["n_links"])) +
+                                " links, filter has " + std::to_string(N));
+  if (d.contains("mag_gate_action")) {
+    const std::string a = nb::cast<std::string>(d["mag_gate_action"]);
+    if (a != "skip" && a != "inflate") throw std::invalid_argument("mag_gate_action: 'skip' or 'inflate'");
+    p.mag_gate_action = a == "skip" ? GateAction::kSkip : GateAction::kInflate;
+  }
+  auto per_link = [&](const char* name, auto fn) {
+    if (!d.contains(name)) return;
+    nb::list l = nb::cast<nb::list>(d[name]);
+    if (nb::len(l) != size_t(N)) throw std::invalid_argument(std::string(name) + ": need one entry per link");
+    for (int i = 0; i < N; ++i) fn(i, l[i]);
+  };
+  per_link("links", [&](int i, nb::handle h) {
+    nb::dict l = nb::cast<nb::dict>(h);
+    for (auto [k, v] : l) {
+      const std::string key = nb::cast<std::string>(k);
+      bool known = false;
+#define X(f) if (key == #f) { p.links[i].f = S(nb::cast<double>(v)); known = true; }
+      LF_LINK_FIELDS(X)
+#undef X
+      if (!known) throw std::invalid_argument("unknown link parameter '" + key + "'");
+    }
+  });
+  per_link("imu", [&](int i, nb::handle h) { mountFromDict(h, p.imu[i]); });
+  per_link("mag_a", [&](int i, nb::handle h) { mountFromDict(h, p.mag_a[i]); });
+  per_link("mag_b", [&](int i, nb::handle h) { mountFromDict(h, p.mag_b[i]); });
+  if (d.contains("sensors")) {
+    nb::dict s = nb::cast<nb::dict>(d["sensors"]);
+    if (s.contains("gyro")) p.sensors.gyro = nb::cast<bool>(s["gyro"]);
+    if (s.contains("accel")) p.sensors.accel = nb::cast<bool>(s["accel"]);
+    if (s.contains("estimate_gyro_bias")) p.sensors.estimate_gyro_bias = nb::cast<bool>(s["estimate_gyro_bias"]);
+    if (s.contains("clamp_joint_limits")) p.sensors.clamp_joint_limits = nb::cast<bool>(s["clamp_joint_limits"]);
+    if (s.contains("mag_model")) {
+      const std::string m = nb::cast<std::string>(s["mag_model"]);
+      if (m == "none") p.sensors.mag_model = MagModel::kNone;
+      else if (m == "initial") p.sensors.mag_model = MagModel::kInitialReference;
+      else if (m == "previous") p.sensors.mag_model = MagModel::kPreviousStep;
+      else throw std::invalid_argument("mag_model: 'none', 'initial' or 'previous'");
+    }
+    if (s.contains("mag_source")) {
+      const std::string m = nb::cast<std::string>(s["mag_source"]);
+      if (m != "single" && m != "pair") throw std::invalid_argument("mag_source: 'single' or 'pair'");
+      p.sensors.mag_source = m == "single" ? MagSource::kSingle : MagSource::kCoupledPair;
+    }
+  }
+  return p;
+}
+
+template <int N, typename S>
+struct PyFilter {
+  using F = PlanarEkf<N, S>;
+  static constexpr int D = F::kDim;
+  F ekf;
+
+  explicit PyFilter(const nb::dict& params) { ekf.setup(paramsFromDict<N, S>(params)); }
+
+  template <typename A>
+  static void checkShape(const char* name, const A& arr, size_t ndim, const size_t* want) {
+    bool ok = arr.ndim() == ndim;
+    for (size_t i = 0; ok && i < ndim; ++i) ok = size_t(arr.shape(i)) == want[i];
+    if (!ok) throw std::invalid_argument(std::string(name) + " has the wrong shape");
+  }
+
+  Sample<N, S> sampleAt(const double* g, const double* a, const double* ma, const double* mb, const uint8_t* fl) {
+    Sample<N, S> s;
+    for (int i = 0; i < N; ++i) {
+      for (int c = 0; c < 3; ++c) {
+        s.gyro_rad_s[i](c) = S(g[3 * i + c]);
+        s.accel_m_s2[i](c) = S(a[3 * i + c]);
+        s.mag_a_uT[i](c) = S(ma[3 * i + c]);
+        s.mag_b_uT[i](c) = S(mb[3 * i + c]);
+      }
+      s.flags[i] = fl[i];
+    }
+    return s;
+  }
+
+  void step(Arr<const double> g, Arr<const double> a, Arr<const double> ma, Arr<const double> mb,
+            Arr<const uint8_t> fl, double dt) {
+    const size_t w3[2] = {N, 3}, w1[1] = {N};
+    checkShape("gyro", g, 2, w3);
+    checkShape("accel", a, 2, w3);
+    checkShape("mag_a", ma, 2, w3);
+    checkShape("mag_b", mb, 2, w3);
+    checkShape("flags", fl, 1, w1);
+    ekf.step(sampleAt(g.data(), a.data(), ma.data(), mb.data(), fl.data()), S(dt));
+  }
+
+  // A whole recording in C++: arrays (T, N, 3), flags (T, N), dt (T,). Returns x (T, D),
+  // P diagonal (T, D), status (T,), and, with store_covariance, full P (T, D, D).
+  nb::dict runBatch(Arr<const double> g, Arr<const double> a, Arr<const double> ma, Arr<const double> mb,
+                    Arr<const uint8_t> fl, Arr<const double> dt, bool store_covariance) {
+    const size_t T = dt.shape(0);
+    const size_t w3[3] = {T, N, 3}, w2[2] = {T, N}, w1[1] = {T};
+    checkShape("dt", dt, 1, w1);
+    checkShape("gyro", g, 3, w3);
+    checkShape("accel", a, 3, w3);
+    checkShape("mag_a", ma, 3, w3);
+    checkShape("mag_b", mb, 3, w3);
+    checkShape("flags", fl, 2, w2);
+    double* x = new double[T * D];
+    double* pd = new double[T * D];
+    uint32_t* st = new uint32_t[T];
+    double* pf = store_covariance ? new double[T * D * D] : nullptr;
+    {
+      nb::gil_scoped_release release;
+      for (size_t k = 0; k < T; ++k) {
+        const size_t o = k * N * 3;
+        ekf.step(sampleAt(g.data() + o, a.data() + o, ma.data() + o, mb.data() + o, fl.data() + k * N), S(dt.data()[k]));
+        for (int i = 0; i < D; ++i) {
+          x[k * D + i] = double(ekf.x()(i));
+          pd[k * D + i] = double(ekf.P()(i, i));
+        }
+        st[k] = ekf.status();
+        if (pf)
+          for (int i = 0; i < D; ++i)
+            for (int j = 0; j < D; ++j) pf[(k * D + i) * D + j] = double(ekf.P()(i, j));
+      }
+    }
+    auto own = [](auto* ptr) { return nb::capsule(ptr, [](void* p) noexcept { delete[] static_cast<decltype(ptr)>(p); }); };
+    nb::dict out;
+    out["x"] = nb::ndarray<nb::numpy, double, nb::ndim<2>>(x, {T, size_t(D)}, own(x));
+    out["P_diag"] = nb::ndarray<nb::numpy, double, nb::ndim<2>>(pd, {T, size_t(D)}, own(pd));
+    out["status"] = nb::ndarray<nb::numpy, uint32_t, nb::ndim<1>>(st, {T}, own(st));
+    if (pf) out["P"] = nb::ndarray<nb::numpy, double, nb::ndim<3>>(pf, {T, size_t(D), size_t(D)}, own(pf));
+    return out;
+  }
+
+  nb::ndarray<nb::numpy, double, nb::ndim<1>> x() const {
+    double* v = new double[D];
+    for (int i = 0; i < D; ++i) v[i] = double(ekf.x()(i));
+    return nb::ndarray<nb::numpy, double, nb::ndim<1>>(v, {size_t(D)}, nb::capsule(v, [](void* p) noexcept { delete[] static_cast<double*>(p); }));
+  }
+  nb::ndarray<nb::numpy, double, nb::ndim<2>> P() const {
+    double* v = new double[D * D];
+    for (int i = 0; i < D; ++i)
+      for (int j = 0; j < D; ++j) v[i * D + j] = double(ekf.P()(i, j));
+    return nb::ndarray<nb::numpy, double, nb::ndim<2>>(v, {size_t(D), size_t(D)}, nb::capsule(v, [](void* p) noexcept { delete[] static_cast<double*>(p); }));
+  }
+  void setMean(Arr<const double> v) {
+    if (v.ndim() != 1 || v.shape(0) != size_t(D)) throw std::invalid_argument("x must have the state's length");
+    typename F::StateVec x;
+    for (int i = 0; i < D; ++i) x(i) = S(v.data()[i]);
+    ekf.setMean(x);
+  }
+  nb::dict counters() const {
+    const Counters& c = ekf.counters();
+    nb::dict d;
+    d["steps"] = c.steps;
+    d["nonfinite_inputs"] = c.nonfinite_inputs;
+    d["saturated"] = c.saturated;
+    d["rejected_updates"] = c.rejected_updates;
+    d["resets"] = c.resets;
+    d["mag_gated"] = c.mag_gated;
+    d["clamps"] = c.clamps;
+    d["bad_dt"] = c.bad_dt;
+    return d;
+  }
+};
+
+template <int N, typename S>
+void bindFilter(nb::module_& m, const char* name) {
+  using PF = PyFilter<N, S>;
+  nb::class_<PF>(m, name)
+      .def(nb::init<const nb::dict&>(), nb::arg("params"))
+      .def_prop_ro_static("n_links", [](nb::handle) { return N; })
+      .def_prop_ro_static("dim", [](nb::handle) { return PF::D; })
+      .def("reset", [](PF& f) { f.ekf.reset(); })
+      .def("predict", [](PF& f, double dt) { f.ekf.predict(S(dt)); }, nb::arg("dt_s"))
+      .def("step", &PF::step, nb::arg("gyro"), nb::arg("accel"), nb::arg("mag_a"), nb::arg("mag_b"),
+           nb::arg("flags"), nb::arg("dt_s"))
+      .def("run_batch", &PF::runBatch, nb::arg("gyro"), nb::arg("accel"), nb::arg("mag_a"), nb::arg("mag_b"),
+           nb::arg("flags"), nb::arg("dt_s"), nb::arg("store_covariance") = false)
+      .def("set_mag_reference",
+           [](PF& f, int link, double mx, double my, double var) {
+             if (link < 0 || link >= N) throw std::invalid_argument("link out of range");
+             f.ekf.setMagReference(link, Vec2<S>(S(mx), S(my)), S(var));
+           },
+           nb::arg("link"), nb::arg("mx_uT"), nb::arg("my_uT"), nb::arg("var_uT2"))
+      .def("set_gyro_bias",
+           [](PF& f, int link, double b, double var) {
+             if (link < 0 || link >= N) throw std::invalid_argument("link out of range");
+             f.ekf.setGyroBias(link, S(b), S(var));
+           },
+           nb::arg("link"), nb::arg("bias_rad_s"), nb::arg("var"))
+      .def("set_mean", &PF::setMean, nb::arg("x"))
+      .def_prop_ro("x", &PF::x)
+      .def_prop_ro("P", &PF::P)
+      .def_prop_ro("status", [](const PF& f) { return f.ekf.status(); })
+      .def_prop_ro("counters", &PF::counters)
+      .def("nis", [](const PF& f, int kind) {
+             return std::make_pair(double(f.ekf.nis(UpdateKind(kind))), f.ekf.nisDof(UpdateKind(kind)));
+           })
+      .def_prop_ro("params", [](const PF& f) { return paramsToDict<N, S>(f.ekf.params()); });
+}
+
+template <int N>
+nb::dict defaultParams() {
+  return paramsToDict<N, double>(sledRigParams<N, double>());
+}
+
+}  // namespace
+
+NB_MODULE(_core, m) {
+  m.doc() = "linkfuse estimator core (the firmware's C++ filter), for offline fusion and tests";
+  bindFilter<1, double>(m, "PlanarEkf1");
+  bindFilter<2, double>(m, "PlanarEkf2");
+  bindFilter<3, double>(m, "PlanarEkf3");
+  bindFilter<4, double>(m, "PlanarEkf4");
+  bindFilter<5, double>(m, "PlanarEkf5");
+  bindFilter<6, double>(m, "PlanarEkf6");
+  bindFilter<2, float>(m, "PlanarEkf2f");
+  m.def("default_params", [](int n) -> nb::dict {
+    switch (n) {
+      case 1: return defaultParams<1>();
+      case 2: return defaultParams<2>();
+      case 3: return defaultParams<3>();
+      case 4: return defaultParams<4>();
+      case 5: return defaultParams<5>();
+      case 6: return defaultParams<6>();
+      default: throw std::invalid_argument("1..6 links");
+    }
+  }, nb::arg("n_links"));
+  nb::dict bits;
+  bits["gyro_used"] = uint32_t(kStatusGyroUsed);
+  bits["accel_used"] = uint32_t(kStatusAccelUsed);
+  bits["mag_used"] = uint32_t(kStatusMagUsed);
+  bits["mag_disturbed"] = uint32_t(kStatusMagDisturbed);
+  bits["mag_skipped"] = uint32_t(kStatusMagSkipped);
+  bits["input_nonfinite"] = uint32_t(kStatusInputNonFinite);
+  bits["saturated"] = uint32_t(kStatusSaturated);
+  bits["update_rejected"] = uint32_t(kStatusUpdateRejected);
+  bits["reset"] = uint32_t(kStatusReset);
+  bits["clamped"] = uint32_t(kStatusClamped);
+  bits["bad_dt"] = uint32_t(kStatusBadDt);
+  bits["predict_failed"] = uint32_t(kStatusPredictFailed);
+  bits["mag_ref_captured"] = uint32_t(kStatusMagRefCaptured);
+  m.attr("STATUS_BITS") = bits;
+  m.attr("SAMPLE_GYRO") = int(kSampleGyro);
+  m.attr("SAMPLE_ACCEL") = int(kSampleAccel);
+  m.attr("SAMPLE_MAG_A") = int(kSampleMagA);
+  m.attr("SAMPLE_MAG_B") = int(kSampleMagB);
+}
