@@ -22,6 +22,9 @@ def _bench(args: argparse.Namespace) -> int:
     if args.what == "protocol":
         from .bench.protocol_bench import main as bench_main
         return bench_main(frames=args.frames)
+    if args.what == "accuracy":
+        from .bench.accuracy import main as bench_main
+        return bench_main(out=args.out, seeds=args.seeds)
     print(f"unknown benchmark {args.what}", file=sys.stderr)
     return 2
 
@@ -46,8 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     b.set_defaults(func=_bus_budget)
 
     be = sub.add_parser("bench", help="benchmarks that print what they measure")
-    be.add_argument("what", choices=["protocol"])
-    be.add_argument("--frames", type=int, default=1_000_000)
+    be.add_argument("what", choices=["protocol", "accuracy"])
+    be.add_argument("--frames", type=int, default=1_000_000, help="protocol: frames in the recording")
+    be.add_argument("--out", default="docs/accuracy", help="accuracy: output folder (table, figures)")
+    be.add_argument("--seeds", type=int, default=3, help="accuracy: seeds per speed and field")
     be.set_defaults(func=_bench)
 
     args = ap.parse_args(argv)

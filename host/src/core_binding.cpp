@@ -66,7 +66,7 @@ const char* magModelName(MagModel m) {
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
   X(gyro_bias_rw_rad_s_sqrt_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
-  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance)
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
 
@@ -78,6 +78,7 @@ nb::dict paramsToDict(const Params<N, S>& p) {
   LF_SCALARS(X)
 #undef X
   d["mag_gate_action"] = p.mag_gate_action == GateAction::kSkip ? "skip" : "inflate";
+  d["gate_max_consecutive"] = p.gate_max_consecutive;
   nb::list links, imu, ma, mb;
   for (int i = 0; i < N; ++i) {
     nb::dict l;
@@ -110,7 +111,8 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
   for (auto [k, v] : d) {
     const std::string key = nb::cast<std::string>(k);
     bool known = key == "n_links" || key == "links" || key == "imu" || key == "mag_a" || key == "mag_b" ||
-                 key == "sensors" || key == "mag_gate_action";
+                 key == "sensors" || key == "mag_gate_action" || key == "gate_max_consecutive";
+    if (key == "gate_max_consecutive") p.gate_max_consecutive = nb::cast<int>(v);
 #define X(f) if (key == #f) { p.f = S(nb::cast<double>(v)); known = true; }
     LF_SCALARS(X)
 #undef X
@@ -274,6 +276,9 @@ struct PyFilter {
     d["mag_gated"] = c.mag_gated;
     d["clamps"] = c.clamps;
     d["bad_dt"] = c.bad_dt;
+    d["gated_gyro"] = c.gated[0];
+    d["gated_accel"] = c.gated[1];
+    d["gated_mag"] = c.gated[2];
     return d;
   }
 };
@@ -304,8 +309,8 @@ void bindFilter(nb::module_& m, const char* name) {
            },
            nb::arg("link"), nb::arg("bias_rad_s"), nb::arg("var"))
       .def("set_mean", &PF::setMean, nb::arg("x"))
-      .def_prop_ro("x", &PF::x)
-      .def_prop_ro("P", &PF::P)
+      .def_prop_ro("x", &PF::x, nb::rv_policy::take_ownership)
+      .def_prop_ro("P", &PF::P, nb::rv_policy::take_ownership)
       .def_prop_ro("status", [](const PF& f) { return f.ekf.status(); })
       .def_prop_ro("counters", &PF::counters)
       .def("nis", [](const PF& f, int kind) {
@@ -355,6 +360,7 @@ NB_MODULE(_core, m) {
   bits["bad_dt"] = uint32_t(kStatusBadDt);
   bits["predict_failed"] = uint32_t(kStatusPredictFailed);
   bits["mag_ref_captured"] = uint32_t(kStatusMagRefCaptured);
+  bits["innovation_gated"] = uint32_t(kStatusInnovationGated);
   m.attr("STATUS_BITS") = bits;
   m.attr("SAMPLE_GYRO") = int(kSampleGyro);
   m.attr("SAMPLE_ACCEL") = int(kSampleAccel);

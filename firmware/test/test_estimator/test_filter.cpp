@@ -439,3 +439,32 @@ TEST_CASE("float and double builds agree on the same data") {
   CHECK(worst_rate < 1e-2);
   CHECK(ef.counters().resets == 0);
 }
+
+TEST_CASE("innovation gate: an outlier is rejected and counted; a persistent one cannot lock the filter out") {
+  auto p = testParams(conventionalSensorSet());
+  p.sensors.mag_model = MagModel::kNone;
+  p.gate_max_consecutive = 5;
+  p.gate_sigma_gyro = 5;
+  Ekf ekf;
+  ekf.setup(p);
+  Sample<kN, double> s;
+  for (int i = 0; i < kN; ++i) s.flags[i] = kSampleGyro;
+  ekf.step(s, 1e-3);
+  CHECK((ekf.status() & kStatusGyroUsed));
+  for (int i = 0; i < kN; ++i) s.gyro_rad_s[i] << 0, 0, 3.0;  // 3 rad/s from rest: far beyond 5 sigma
+  ekf.step(s, 1e-3);
+  CHECK((ekf.status() & kStatusInnovationGated));
+  CHECK_FALSE((ekf.status() & kStatusGyroUsed));
+  CHECK(ekf.counters().gated[int(UpdateKind::kGyro)] == 1);
+  int used_after = -1;
+  for (int k = 0; k < 10 && used_after < 0; ++k) {
+    ekf.step(s, 1e-3);
+    if (ekf.status() & kStatusGyroUsed) used_after = k;
+  }
+  CHECK(used_after == 4);  // 5 rejections in a row, then the next update is let through
+  p.gate_sigma_gyro = 0;  // disabled (the default for the gyro): the same jump is taken at once
+  Ekf open;
+  open.setup(p);
+  open.step(s, 1e-3);
+  CHECK((open.status() & kStatusGyroUsed));
+}

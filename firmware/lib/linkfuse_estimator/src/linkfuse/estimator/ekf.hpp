@@ -37,6 +37,7 @@ enum StatusBits : std::uint32_t {
   kStatusBadDt = 1u << 10,          // non-finite, non-positive or > 1 s sample period: no predict
   kStatusPredictFailed = 1u << 11,  // mass matrix not positive definite: no predict
   kStatusMagRefCaptured = 1u << 12, // a magnetometer reference was taken this step
+  kStatusInnovationGated = 1u << 13, // an update was rejected by the innovation gate
 };
 
 struct Counters {
@@ -48,6 +49,7 @@ struct Counters {
   std::uint32_t mag_gated = 0;
   std::uint32_t clamps = 0;
   std::uint32_t bad_dt = 0;
+  std::uint32_t gated[3] = {0, 0, 0};  // innovation-gate rejections: gyro, accel, mag
 };
 
 enum class UpdateKind : unsigned char { kGyro = 0, kAccel, kMag, kCount };
@@ -88,6 +90,7 @@ class PlanarEkf {
     for (int i = 0; i < N; ++i)
       coeffs_.R_link_mag_a[i] = params_.mag_a[i].R_link_sensor.template block<2, 2>(0, 0);
     counters_ = Counters{};
+    for (int& r : gate_run_) r = 0;
     reset();
   }
 
@@ -213,6 +216,22 @@ class PlanarEkf {
     s_mat = S(0.5) * (s_mat + s_mat.transpose()).eval();
     Mat<S, M, M> l = s_mat;
     if (!choleskyInPlace<S, M>(l)) return reject();
+    const S gate = kind == UpdateKind::kGyro    ? params_.gate_sigma_gyro
+                   : kind == UpdateKind::kAccel ? params_.gate_sigma_accel
+                                                : params_.gate_sigma_mag;
+    if (gate > S(0)) {
+      const S g2 = gate * gate;
+      bool outlier = false;
+      for (int i = 0; i < M; ++i) outlier = outlier || m.y(i) * m.y(i) > g2 * s_mat(i, i);
+      int& run = gate_run_[int(kind)];
+      if (outlier && run < params_.gate_max_consecutive) {
+        ++run;
+        status_ |= kStatusInnovationGated;
+        ++counters_.gated[int(kind)];
+        return false;
+      }
+      run = 0;
+    }
     Mat<S, M, kDim> kt = pht.transpose();  // K^T = S^{-1} H P
     choleskySolveInPlace<S, M, kDim>(l, kt);
     Mat<S, M, 1> siy = m.y;
@@ -415,6 +434,7 @@ class PlanarEkf {
   Counters counters_{};
   S nis_[int(UpdateKind::kCount)] = {};
   int nis_dim_[int(UpdateKind::kCount)] = {};
+  int gate_run_[int(UpdateKind::kCount)] = {};
   // Scratch kept as members: MCU stacks are small.
   Rk4Result<N, S> rk4_{};
   Measurement<S, N, kDim> meas_n_{};

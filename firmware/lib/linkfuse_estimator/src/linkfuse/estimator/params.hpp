@@ -94,6 +94,18 @@ struct Params {
   GateAction mag_gate_action = GateAction::kInflate;
   S mag_gate_inflation = S(100);
 
+  // Innovation gates, per measurement kind: an update in which any row's innovation exceeds this
+  // many standard deviations of its innovation covariance is rejected (0 disables). Model errors
+  // the filter cannot know (base acceleration at impact, bandwidth lag at joint-stop hits,
+  // magnetic disturbances) show up as such outliers. Off for the gyro by default: at an impact
+  // it is the process model that is wrong, and the gyro is what must correct it. After
+  // gate_max_consecutive rejections in a row of one kind the next update is let through, so a
+  // diverged filter cannot lock itself out.
+  S gate_sigma_gyro = S(0);
+  S gate_sigma_accel = S(5);
+  S gate_sigma_mag = S(5);
+  int gate_max_consecutive = 50;
+
   // Divergence guard: any state variance above this (or non-finite) resets the filter.
   S max_variance = S(1e6);
 };

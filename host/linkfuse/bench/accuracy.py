@@ -1,0 +1,192 @@
+"""The thesis's accuracy comparison (ch. 6) on the simulated sled rig.
+
+    linkfuse bench accuracy [--out docs/accuracy] [--seeds 3]
+
+For each collision speed x {uniform, nonuniform} field x seed: one simulated sled run (rig physics
+by an adaptive solver, sensors from datasheet figures), and every method on the same raw data:
+conventional, DMF, DMF + coupled pair + previous-step reference ("proposed"), and VQF per link.
+Each method is tuned on its own grid (24 points each) on separate tuning runs (1.83 m/s, both
+fields, two seeds not used for evaluation). Joint-angle RMSE over the motion window (release to end).
+Writes table.csv, table.md and the figures corresponding to Figs. 6.7, 6.8, 6.12 and 6.14.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..fusion import METHODS, joint_rmse_deg, run_method, tune
+from ..sim.scenario import THESIS_SPEEDS, sled_run
+
+LABEL = {"conventional": "conventional (gyro + mag, initial ref.)", "dmf": "DMF (+ centripetal accel.)",
+         "proposed": "DMF + coupled pair + previous-step ref.", "vqf": "VQF per link (9D)"}
+COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple"}
+TUNING_SEEDS = (1000, 1001)
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", "nonuniform")) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    _progress(f"tuning each method on its own grid (1.83 m/s, both fields, seeds {TUNING_SEEDS})")
+    tuning_runs = [sled_run(1.83, f, seed=s) for f in fields for s in TUNING_SEEDS]
+    tuned = {}
+    for m in METHODS:
+        best, err = tune(m, tuning_runs)
+        tuned[m] = best
+        _progress(f"  {m:<13} {json.dumps(best)}  (tuning RMSE {err:.2f} deg)")
+    rows = []
+    keep_runs = {}
+    cost_ekf, cost_vqf = [], []
+    total = len(speeds) * len(fields) * seeds
+    k = 0
+    for fld in fields:
+        for v in speeds:
+            for seed in range(seeds):
+                k += 1
+                r = sled_run(v, fld, seed=seed)
+                _progress(f"[{k}/{total}] {fld} {v} m/s seed {seed}: collision {r.truth.v_collision:.3f} m/s")
+                for m in METHODS:
+                    res = run_method(m, r.raw, r.rig, r.suite, tuned[m])
+                    e = joint_rmse_deg(res, r.raw, r.truth.t_release)
+                    rows.append(dict(method=m, field=fld, speed=v, seed=seed, rmse_q1_deg=e[0], rmse_q2_deg=e[1],
+                                     max_err_q1_deg=float(np.max(np.abs(np.degrees(res.q[:, 0] - r.raw.truth_q[:, 0])))),
+                                     max_err_q2_deg=float(np.max(np.abs(np.degrees(res.q[:, 1] - r.raw.truth_q[:, 1]))))))
+                    per_sample = res.seconds / (len(r.raw.t_s) * r.raw.accel.shape[1])
+                    (cost_vqf if m == "vqf" else cost_ekf if m == "proposed" else []).append(per_sample)
+                    if seed == 0 and ((fld == "uniform" and v == 2.1) or (fld == "nonuniform" and v == 1.43)):
+                        keep_runs.setdefault((fld, v), (r, {}))[1][m] = res
+    summary = _summarise(rows, speeds, fields)
+    _write(out_dir, rows, summary, tuned, speeds, fields)
+    _figures(out_dir, summary, keep_runs, speeds, fields)
+    ekf_us = statistics.median(cost_ekf) * 1e6
+    vqf_us = statistics.median(cost_vqf) * 1e6
+    text = _table_text(summary, speeds, fields)
+    text += (f"\nper link-sample cost, measured in this process (median over runs): our batch filter "
+             f"(proposed, C++ via binding) {ekf_us:.3f} us, VQF batch {vqf_us:.3f} us, ratio ours/VQF "
+             f"{ekf_us / vqf_us:.2f}\n")
+    text += f"wall time {time.perf_counter() - t_start:.0f} s\n"
+    (out_dir / "summary.txt").write_text(text)
+    print(text)
+    return summary
+
+
+def _summarise(rows, speeds, fields):
+    out = {}
+    for fld in fields:
+        for v in speeds:
+            for m in METHODS:
+                sel = [r for r in rows if r["method"] == m and r["field"] == fld and r["speed"] == v]
+                q1 = np.array([r["rmse_q1_deg"] for r in sel])
+                q2 = np.array([r["rmse_q2_deg"] for r in sel])
+                out[(m, fld, v)] = dict(q1=q1.mean(), q1_sd=q1.std(ddof=1) if len(q1) > 1 else 0.0,
+                                        q2=q2.mean(), q2_sd=q2.std(ddof=1) if len(q2) > 1 else 0.0)
+    return out
+
+
+def _table_text(summary, speeds, fields) -> str:
+    lines = ["joint-angle RMSE over the motion window, deg (mean +- std over seeds)", ""]
+    head = f"{'field':<11}{'speed':>6}  " + "".join(f"{m:>22}" for m in METHODS) + f"{'conv/proposed':>15}"
+    lines.append(head)
+    for fld in fields:
+        for v in speeds:
+            cells = []
+            for m in METHODS:
+                s = summary[(m, fld, v)]
+                cells.append(f"{s['q1']:5.2f}+-{s['q1_sd']:4.2f} /{s['q2']:5.2f}+-{s['q2_sd']:4.2f}")
+            c = summary[("conventional", fld, v)]
+            p = summary[("proposed", fld, v)]
+            ratio = (c["q1"] + c["q2"]) / (p["q1"] + p["q2"])
+            lines.append(f"{fld:<11}{v:>6.2f}  " + "".join(f"{x:>22}" for x in cells) + f"{ratio:>15.2f}")
+    lines.append("(each cell: q1 / q2)")
+    return "\n".join(lines) + "\n"
+
+
+def _write(out_dir, rows, summary, tuned, speeds, fields):
+    with open(out_dir / "runs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    with open(out_dir / "table.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "field", "speed_m_s", "rmse_q1_deg_mean", "rmse_q1_deg_std", "rmse_q2_deg_mean",
+                    "rmse_q2_deg_std"])
+        for (m, fld, v), s in summary.items():
+            w.writerow([m, fld, v, f"{s['q1']:.3f}", f"{s['q1_sd']:.3f}", f"{s['q2']:.3f}", f"{s['q2_sd']:.3f}"])
+    md = ["| field | speed (m/s) | " + " | ".join(LABEL[m] for m in METHODS) + " | conventional / proposed |",
+          "|---|---:|" + "---:|" * len(METHODS) + "---:|"]
+    for fld in fields:
+        for v in speeds:
+            cells = [f"{summary[(m, fld, v)]['q1']:.2f} / {summary[(m, fld, v)]['q2']:.2f}" for m in METHODS]
+            c, p = summary[("conventional", fld, v)], summary[("proposed", fld, v)]
+            md.append(f"| {fld} | {v:.2f} | " + " | ".join(cells) + f" | {(c['q1'] + c['q2']) / (p['q1'] + p['q2']):.2f} |")
+    md.append("")
+    md.append("Cells: RMSE of q1 / q2 in degrees, mean over seeds. Tuning chosen per method:")
+    for m, t in tuned.items():
+        md.append(f"- {m}: `{json.dumps(t)}`")
+    (out_dir / "table.md").write_text("\n".join(md) + "\n")
+
+
+def _figures(out_dir, summary, keep_runs, speeds, fields):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for (fld, v), name in ((("uniform", 2.1), "fig_6_7_uniform_2p1"), (("nonuniform", 1.43), "fig_6_12_nonuniform_1p43")):
+        if (fld, v) not in keep_runs:
+            continue
+        r, results = keep_runs[(fld, v)]
+        t = r.raw.t_s
+        fig, ax = plt.subplots(2, 2, figsize=(12, 7), sharex=True)
+        for j in range(2):
+            ax[0, j].plot(t, np.degrees(r.raw.truth_q[:, j]), "b--", lw=2, label="truth (solver)")
+            for m, res in results.items():
+                ax[0, j].plot(t, np.degrees(res.q[:, j]), color=COLOR[m], lw=1, label=LABEL[m])
+            ax[0, j].set_ylabel(f"q{j + 1} (deg)")
+            ax[1, j].plot(t, r.raw.gyro[:, j, 2] - (r.raw.gyro[:, j - 1, 2] if j else 0), color="0.7", lw=0.8,
+                          label="gyro (link z, difference for q2)")
+            ax[1, j].plot(t, r.raw.truth_qd[:, j], "b--", lw=1.5, label="truth")
+            for m in ("dmf", "proposed"):
+                if m in results:
+                    ax[1, j].plot(t, results[m].qd[:, j], color=COLOR[m], lw=1, label=LABEL[m])
+            ax[1, j].set_ylabel(f"dq{j + 1}/dt (rad/s)")
+            ax[1, j].set_xlabel("time (s)")
+        ax[0, 0].legend(fontsize=7)
+        ax[1, 0].legend(fontsize=7)
+        fig.suptitle(f"simulated sled run, {fld} field, {v} m/s (seed 0)")
+        fig.tight_layout()
+        fig.savefig(out_dir / f"{name}.png", dpi=110)
+        plt.close(fig)
+    for fld, name in (("uniform", "fig_6_8_rmse_vs_speed_uniform"), ("nonuniform", "fig_6_14_rmse_vs_speed_nonuniform")):
+        if fld not in fields:
+            continue
+        fig, ax = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+        for j, key in enumerate(("q1", "q2")):
+            for m in METHODS:
+                y = [summary[(m, fld, v)][key] for v in speeds]
+                e = [summary[(m, fld, v)][key + "_sd"] for v in speeds]
+                ax[j].errorbar(speeds, y, yerr=e, marker="o", color=COLOR[m], label=LABEL[m], capsize=3)
+            ax[j].set_xlabel("collision speed (m/s)")
+            ax[j].set_title(f"RMSE {key}")
+            ax[j].grid(alpha=0.3)
+        ax[0].set_ylabel("RMSE (deg)")
+        ax[0].legend(fontsize=7)
+        fig.suptitle(f"joint-angle RMSE vs speed, {fld} field (mean +- std over seeds)")
+        fig.tight_layout()
+        fig.savefig(out_dir / f"{name}.png", dpi=110)
+        plt.close(fig)
+
+
+def main(out: str = "docs/accuracy", seeds: int = 3) -> int:
+    run(Path(out), seeds=seeds)
+    return 0

@@ -1,0 +1,79 @@
+"""The C++ estimator core through the binding, against the numpy reference, on simulated data.
+
+Conventions: state [q, qd, b_g, phi] (N = 2), 1 kHz; the reference takes its Jacobians by
+central differences, the C++ core analytically. What this proves: the two agree step by step
+(every sensor set: conventional, DMF, proposed) through rest, release, impact and joint-stop
+hits; run_batch equals stepping; parameters round-trip and bad ones are refused with a message.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from linkfuse import _core
+from linkfuse.fusion import SENSOR_SETS, filter_inputs, rig_params
+from linkfuse.reference import ReferenceEkf
+from linkfuse.sim.scenario import sled_run
+
+
+@pytest.fixture(scope="module")
+def run():
+    return sled_run(2.1, "nonuniform", seed=3)
+
+
+@pytest.mark.parametrize("method", ["conventional", "dmf", "proposed"])
+def test_cpp_core_matches_numpy_reference_step_by_step(run, method):
+    p = rig_params(run.rig, run.suite)
+    p["sensors"] = {**p["sensors"], **SENSOR_SETS[method]}
+    cpp = _core.PlanarEkf2(p)
+    ref = ReferenceEkf(cpp.params)
+    g, a, ma, mb, fl, dt = filter_inputs(run.raw)
+    worst_x, worst_p = 0.0, 0.0
+    steps = range(0, 1400)  # rest, release, pull, impact and the first stop hits
+    for k in steps:
+        cpp.step(g[k], a[k], ma[k], mb[k], fl[k], dt[k])
+        ref.step(g[k], a[k], ma[k], mb[k], fl[k], dt[k])
+        worst_x = max(worst_x, float(np.max(np.abs(cpp.x - ref.x))))
+        worst_p = max(worst_p, float(np.max(np.abs(cpp.P - ref.P) / (np.abs(ref.P).max() + 1e-300))))
+    assert worst_x < 1e-6, worst_x
+    assert worst_p < 1e-5, worst_p
+
+
+def test_run_batch_equals_stepping(run):
+    p = _core.default_params(2)
+    inputs = filter_inputs(run.raw)
+    out = _core.PlanarEkf2(p).run_batch(*inputs, store_covariance=True)
+    f = _core.PlanarEkf2(p)
+    g, a, ma, mb, fl, dt = inputs
+    for k in range(300):
+        f.step(g[k], a[k], ma[k], mb[k], fl[k], dt[k])
+    assert np.array_equal(out["x"][299], f.x)
+    assert np.array_equal(out["P"][299], f.P)
+    assert np.allclose(out["P_diag"][299], np.diag(f.P))
+    assert out["status"].shape == (len(dt),)
+
+
+def test_params_round_trip_and_errors():
+    p = _core.default_params(2)
+    f = _core.PlanarEkf2(p)
+    assert f.params["links"][0]["q0_rad"] == pytest.approx(-np.pi / 2)
+    p2 = dict(p, torque_psd_N2m2s=0.5)
+    assert _core.PlanarEkf2(p2).params["torque_psd_N2m2s"] == 0.5
+    with pytest.raises(ValueError, match="unknown filter parameter 'torqe'"):
+        _core.PlanarEkf2(dict(p, torqe=1.0))
+    with pytest.raises(ValueError, match="params are for 2 links"):
+        _core.PlanarEkf3(p)
+    with pytest.raises(ValueError, match="mag_model"):
+        _core.PlanarEkf2(dict(p, sensors=dict(p["sensors"], mag_model="magic")))
+    f = _core.PlanarEkf2(p)
+    with pytest.raises(ValueError, match="wrong shape"):
+        f.step(np.zeros((3, 3)), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)), np.zeros(2, np.uint8), 1e-3)
+
+
+def test_float_build_is_available_and_close(run):
+    p = _core.default_params(2)
+    inputs = filter_inputs(run.raw)
+    xd = _core.PlanarEkf2(p).run_batch(*inputs)["x"]
+    xf = _core.PlanarEkf2f(p).run_batch(*inputs)["x"]
+    assert np.max(np.abs(xd[:, :2] - xf[:, :2])) < 2e-3

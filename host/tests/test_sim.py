@@ -1,0 +1,108 @@
+"""The sled simulator: physics sanity, sensor statistics, the field per sensor position, and the
+OptiTrack export.
+
+Conventions: world z up, platform along x, SI units; sensor statistics are measured during the
+latched rest phase (truth exactly at rest). What this proves: the requested collision speed is
+reached; before release nothing moves; the arm takes at most the platform's kinetic energy; the
+joint stops hold within a small penetration; the accelerometers saturate at impact and say so; the
+noise of each sensor matches its datasheet figure; the two chips of a pair see different fields in
+the nonuniform case; the Motive CSV has the 1.23 layout with missing frames as empty fields.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from linkfuse.sim.field import nonuniform_field, uniform_field
+from linkfuse.sim.optitrack import write_motive_csv
+from linkfuse.sim.rig import RigSpec, energy_terms, simulate_rig
+from linkfuse.sim.scenario import sled_run
+from linkfuse.sim.sensors import FLAG, SensorSuite, point_kinematics
+
+
+@pytest.fixture(scope="module")
+def fast():
+    return sled_run(2.1, "nonuniform", seed=5)
+
+
+@pytest.mark.parametrize("v", [1.43, 1.83, 2.1])
+def test_collision_speed_is_reached(v):
+    tr = simulate_rig(RigSpec(), v)
+    assert tr.v_collision == pytest.approx(v, rel=0.01)
+
+
+def test_rest_energy_and_stops(fast):
+    tr = fast.truth
+    rest = tr.t < tr.t_release
+    assert np.max(np.abs(tr.qd[rest])) < 1e-9 and np.max(np.abs(tr.sd[rest])) < 1e-12
+    e = energy_terms(tr)
+    before = e["platform"][tr.t < tr.t_impact].max()
+    after = e["arm_rel"][tr.t > tr.t_impact].max()
+    assert 0.05 * before < after < before  # the arm takes part of the platform's energy, never more
+    for i, l in enumerate(tr.spec.links):
+        assert tr.q[:, i].min() > l.q_min_rad - 0.03 and tr.q[:, i].max() < l.q_max_rad + 0.03
+    assert abs(tr.sd[-1]) < 0.05  # the platform has stopped
+
+
+def test_impact_saturates_the_accelerometers_and_flags_it(fast):
+    sat = (fast.raw.flags & FLAG["accel_saturated"]) != 0
+    t = fast.raw.t_s
+    assert sat.any()
+    assert not sat[t < fast.truth.t_impact - 0.01].any()
+    assert np.all(np.abs(fast.raw.accel[sat.any(axis=1)]) <= fast.suite.accel.range_m_s2 + 0.01)
+
+
+def test_sensor_noise_matches_the_datasheet_figures(fast):
+    s = SensorSuite()
+    rest = fast.raw.t_s < 0.45
+    g_sd = np.std(fast.raw.gyro[rest, :, 2], axis=0)
+    g_expect = np.hypot(s.gyro.noise_density_rad_s_rtHz * np.sqrt(s.gyro.bandwidth_hz * np.pi / 2), s.gyro.lsb_rad_s / np.sqrt(12))
+    assert np.allclose(g_sd, g_expect, rtol=0.15), (g_sd, g_expect)
+    a_sd = np.std(fast.raw.accel[rest, :, 0], axis=0)
+    a_expect = np.hypot(s.accel.noise_density_m_s2_rtHz * np.sqrt(s.accel.bandwidth_hz * np.pi / 2), 0.01 / np.sqrt(12))
+    assert np.allclose(a_sd, a_expect, rtol=0.15), (a_sd, a_expect)
+    fresh = rest & ((fast.raw.flags[:, 0] & FLAG["mag_a_stale"]) == 0)
+    m_sd = np.std(fast.raw.mag_a[fresh, 0, 0])
+    assert m_sd == pytest.approx(np.hypot(s.mag.noise_uT, 0.05 / np.sqrt(12)), rel=0.15)
+    # gravity on the accelerometer z axis at rest (mounting misalignment is a fraction of a degree)
+    assert np.allclose(np.mean(fast.raw.accel[rest, :, 2], axis=0), 9.80665, atol=0.6)
+
+
+def test_magnetometer_rates_and_stale_marks(fast):
+    t = fast.raw.t_s
+    for name, odr in (("mag_a", 1000.0), ("mag_bno", 30.0)):
+        fresh = (fast.raw.flags[:, 0] & FLAG[f"{name}_stale"]) == 0
+        assert fresh.sum() / t[-1] == pytest.approx(odr, rel=0.03)
+
+
+def test_field_is_evaluated_at_each_sensors_position(fast):
+    tr = fast.truth
+    for fm, differs in ((uniform_field(), False), (nonuniform_field(), True)):
+        pa, _ = point_kinematics(tr, 1, fast.suite.mag_a_pos_link_m)
+        pb, _ = point_kinematics(tr, 1, fast.suite.mag_b_pos_link_m)
+        d = np.max(np.linalg.norm(fm.at(pa, tr.s) - fm.at(pb, tr.s), axis=1))
+        assert (d > 0.1) == differs, d
+
+
+def test_motive_csv_layout(tmp_path, fast):
+    path = write_motive_csv(tmp_path / "take.csv", fast.truth, rate_hz=240.0)
+    rows = list(csv.reader(path.open(encoding="utf-8")))
+    head = rows[0]
+    assert head[:2] == ["Format Version", "1.23"] and "Quaternion" in head and "Millimeters" in head
+    assert rows[1] == []
+    assert rows[2][1] == "Type" and rows[2][2] == "Rigid Body"
+    names = rows[3][2::8]
+    assert names == ["Platform", "Link1", "Link2"]
+    assert rows[6][:4] == ["Frame", "Time (Seconds)", "X", "Y"]
+    data = rows[7:]
+    n = int(head[head.index("Total Exported Frames") + 1])
+    assert len(data) == n
+    link2 = np.array([[float(v) if v else np.nan for v in r[18:22]] for r in data])
+    missing = np.isnan(link2[:, 0])
+    assert 3 <= missing.sum() < 0.05 * n  # a few missing frames, as empty fields
+    q = link2[~missing]
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+    assert (q[:, 3] < 0).any()  # sign not normalised, as in real exports
