@@ -18,9 +18,29 @@ def _bus_budget(args: argparse.Namespace) -> int:
     return 0 if bus_load(c) <= MAX_BUS_LOAD else 3
 
 
+def _session_rebuild(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .capture.session import RAW_LOG, build_tables
+
+    d = Path(args.dir)
+    if not (d / RAW_LOG).exists():
+        print(f"session rebuild: {d / RAW_LOG} not found", file=sys.stderr)
+        return 2
+    s = build_tables(d, progress=lambda m: print(f"[rebuild] {m}", file=sys.stderr))
+    lost = sum(v["lost"] for v in s["loss"].values())
+    print(f"rebuilt {d}: {s['frames']:,} frames -> {s['raw_samples']:,} samples, {s['state_samples']:,} states, "
+          f"{lost} lost, {s['unknown_id_frames']} unknown-id frames, {s['error_frames']} error frames "
+          f"({s['build_seconds']} s)")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     if args.what == "protocol":
         from .bench.protocol_bench import main as bench_main
+        return bench_main(frames=args.frames)
+    if args.what == "capture":
+        from .bench.capture_bench import main as bench_main
         return bench_main(frames=args.frames)
     if args.what == "accuracy":
         from .bench.accuracy import main as bench_main
@@ -49,11 +69,22 @@ def main(argv: list[str] | None = None) -> int:
     b.set_defaults(func=_bus_budget)
 
     be = sub.add_parser("bench", help="benchmarks that print what they measure")
-    be.add_argument("what", choices=["protocol", "accuracy"])
+    be.add_argument("what", choices=["protocol", "accuracy", "capture"])
     be.add_argument("--frames", type=int, default=1_000_000, help="protocol: frames in the recording")
     be.add_argument("--out", default="docs/accuracy", help="accuracy: output folder (table, figures)")
     be.add_argument("--seeds", type=int, default=3, help="accuracy: seeds per speed and field")
     be.set_defaults(func=_bench)
+
+    c = sub.add_parser("capture", help="record the CAN stream into a session folder (= host/capture.py)")
+    from .capture.cli import add_capture_args, run_capture
+    add_capture_args(c)
+    c.set_defaults(func=run_capture)
+
+    se = sub.add_parser("session", help="session tools")
+    se_sub = se.add_subparsers(dest="session_cmd", required=True)
+    rb = se_sub.add_parser("rebuild", help="rebuild a session's tables from its raw log alone")
+    rb.add_argument("dir")
+    rb.set_defaults(func=_session_rebuild)
 
     args = ap.parse_args(argv)
     return int(args.func(args) or 0)

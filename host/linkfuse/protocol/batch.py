@@ -90,6 +90,7 @@ class BatchDecoder:
     def __init__(self, protocol: Protocol | None = None) -> None:
         self.protocol = protocol or default_protocol()
         self._plans: dict[tuple[str, int | None], tuple[np.dtype, list[_SignalPlan]]] = {}
+        self._one: dict = {}
         for m in self.protocol.messages:
             muxer = next((s for s in m.signals if s.is_multiplexer), None)
             if muxer is None:
@@ -114,6 +115,25 @@ class BatchDecoder:
             plans.append(_SignalPlan(s.name, aligned, s.start, s.length, s.is_signed, float(s.scale), float(s.offset)))
         dtype = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": FRAME_BYTES})
         return dtype, plans
+
+    def decode_one(self, data: bytes, name: str, mux: int | None = None) -> dict[str, float]:
+        """One frame (bytes) of a known message, without numpy: for the live path."""
+        key = (name, mux)
+        fast = self._one.get(key)
+        if fast is None:
+            _, plans = self._plans[key]
+            fast = []
+            for p in plans:
+                fast.append((p.name, p.start, p.length, p.signed, p.scale, p.offset))
+            self._one[key] = fast
+        v = int.from_bytes(data[:FRAME_BYTES], "little")
+        out = {}
+        for nm, start, length, signed, scale, offset in fast:
+            raw = (v >> start) & ((1 << length) - 1)
+            if signed and raw >= 1 << (length - 1):
+                raw -= 1 << length
+            out[nm] = raw * scale + offset
+        return out
 
     def dtype(self, name: str, mux: int | None = None) -> np.dtype:
         """The structured dtype (byte-aligned signals) derived from the DBC for a message/mux."""

@@ -78,14 +78,25 @@ def _epochs(key: np.ndarray, seq: np.ndarray, t: np.ndarray, node: np.ndarray, m
     start[1:] = key[1:] != key[:-1]
     reset = np.zeros(n, dtype=bool)
     if reset_times:
+        # A STATUS report of a restart arrives after the restart itself: mark the last backward
+        # step of the counter within the second before the report; failing that, the first frame
+        # after it.
+        d_all = np.zeros(n, dtype=np.int64)
+        d_all[1:] = _wrap(seq[1:] - seq[:-1], modulus)
         for nd, times in reset_times.items():
-            sel = np.flatnonzero(node == nd)
-            if len(sel) < 2:
+            sel = np.flatnonzero((node == nd) & ~start)
+            if len(sel) < 1:
                 continue
-            c = np.searchsorted(np.sort(times), t[sel], side="left")
-            jump = np.zeros(len(sel), dtype=bool)
-            jump[1:] = c[1:] != c[:-1]
-            reset[sel] |= jump & ~start[sel]
+            times = np.sort(np.asarray(times, dtype=float))
+            back = sel[d_all[sel] < 0]
+            tb = t[back]
+            j = np.searchsorted(tb, times, side="right") - 1  # last backward step at or before each report
+            has = (j >= 0) & (tb[np.maximum(j, 0)] > times - 1.0) if len(back) else np.zeros(len(times), bool)
+            if len(back):
+                reset[back[j[has]]] = True
+            ts = t[sel]
+            k = np.searchsorted(ts, times[~has], side="right")  # else: the first frame after it
+            reset[sel[k[k < len(sel)]]] = True
     # Sequential pass over the (rare) backward jumps: unwrap relative to the running maximum.
     u = np.empty(n, dtype=np.int64)
     epoch = np.empty(n, dtype=np.int64)
@@ -355,17 +366,15 @@ class StreamReassembler:
             return []
         k = int(self.protocol.id_message[frame_id])
         node, link = int(self.protocol.id_node[frame_id]), int(self.protocol.id_link[frame_id])
-        row = np.zeros((1, 64), np.uint8)
-        b = np.frombuffer(bytes(data), dtype=np.uint8)[:64]
-        row[0, : len(b)] = b
+        b = bytes(data)[:64]
         if k == self._raw_index and is_fd and len(b) >= 48:
-            dec = {c: v[0] for c, v in self.decoder.decode_rows(row, "RAW").items()}
+            dec = self.decoder.decode_one(b, "RAW")
             return self._accept(node, link, "fd", int(dec["seq"]), 1 << 16, t, dec, None)
         if k == self._frag_index and not is_fd and len(b) >= 8:
-            frag = int(row[0, 0] & 0x0F)
+            frag = b[0] & 0x0F
             if ("RAW_FRAG", frag) not in self.decoder._plans:
                 return []
-            dec = {c: v[0] for c, v in self.decoder.decode_rows(row, "RAW_FRAG", frag).items()}
+            dec = self.decoder.decode_one(b, "RAW_FRAG", frag)
             return self._accept(node, link, "classic", int(dec["seq12"]), 1 << 12, t, dec, frag)
         return []
 

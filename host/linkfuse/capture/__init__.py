@@ -1,0 +1,1 @@
+"""Capture of the CAN stream into session folders, replay, and session rebuild."""
