@@ -10,6 +10,7 @@ VENV=${LINKFUSE_VENV:-$PWD/.venv}
 
 need_apt=()
 command -v g++ >/dev/null 2>&1 || need_apt+=(g++)
+command -v cmake >/dev/null 2>&1 || need_apt+=(cmake)
 [ -f /usr/include/eigen3/Eigen/Core ] || need_apt+=(libeigen3-dev)
 [ -f /usr/include/doctest/doctest.h ] || need_apt+=(doctest-dev)
 python3 -c "import venv, ensurepip" >/dev/null 2>&1 || need_apt+=(python3-venv)
@@ -40,6 +41,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want $(cat host/pyproject.toml 
   echo "$want $(cat host/pyproject.toml 2>/dev/null | md5sum)" >"$stamp"
 fi
 PIO=$VENV/bin/pio
+export PY PIO
+[ "${LINKFUSE_NEED_PIO:-1}" = 1 ] || return 0
 
 registry_reachable() {
   "$PY" - <<'PYEOF'

@@ -35,6 +35,21 @@ def _session_rebuild(args: argparse.Namespace) -> int:
     return 0
 
 
+def _compare(args: argparse.Namespace) -> int:
+    from .analysis.compare import compare
+    from .analysis.optitrack import MotiveFormatError
+
+    try:
+        c = compare(args.session, args.take, args.out, tuple(args.links.split(",")), args.base or None)
+    except MotiveFormatError as exc:
+        print(f"compare: {exc}", file=sys.stderr)
+        return 2
+    for j, (r, m) in enumerate(zip(c.rmse_deg, c.max_err_deg)):
+        print(f"q{j + 1}: RMSE {r:.2f} deg, max {m:.2f} deg")
+    print(f"report: {c.report_dir}/summary.md")
+    return 0
+
+
 def _bench(args: argparse.Namespace) -> int:
     if args.what == "protocol":
         from .bench.protocol_bench import main as bench_main
@@ -85,6 +100,21 @@ def main(argv: list[str] | None = None) -> int:
     rb = se_sub.add_parser("rebuild", help="rebuild a session's tables from its raw log alone")
     rb.add_argument("dir")
     rb.set_defaults(func=_session_rebuild)
+
+    dm = sub.add_parser("demo", help="the main job on a built-in virtual rig (simulate, stream, capture, compare)")
+    dm.add_argument("--out", default="reports/demo", help="output folder (default reports/demo)")
+    dm.add_argument("--speed", type=float, default=2.1, help="collision speed, m/s (default 2.1)")
+    dm.add_argument("--field", choices=["uniform", "nonuniform"], default="nonuniform")
+    dm.add_argument("--seed", type=int, default=0)
+    dm.set_defaults(func=lambda a: __import__("linkfuse.demo", fromlist=["main"]).main(a.out, a.speed, a.field, a.seed))
+
+    cp = sub.add_parser("compare", help="fused joint angles of a session vs an OptiTrack Motive export")
+    cp.add_argument("session")
+    cp.add_argument("take")
+    cp.add_argument("--out", default=None, help="report folder (default SESSION/report)")
+    cp.add_argument("--links", default="Link1,Link2", help="rigid bodies of the links, base to tip")
+    cp.add_argument("--base", default="Platform", help="rigid body of the base ('' for none)")
+    cp.set_defaults(func=_compare)
 
     args = ap.parse_args(argv)
     return int(args.func(args) or 0)

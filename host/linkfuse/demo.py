@@ -1,0 +1,65 @@
+"""`linkfuse demo`: the main job on a built-in virtual rig.
+
+simulated sled run -> the fusion node's filter (the C++ core) -> the protocol's frames on a
+python-can virtual bus -> capture into a session -> compare with the simulated OptiTrack export
+-> RMSE table and report folder.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+
+def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform", seed: int = 0,
+         method: str = "conventional") -> int:
+    from .analysis.compare import compare
+    from .capture.live import capture
+    from .fusion import run_ekf
+    from .sim.optitrack import write_motive_csv
+    from .sim.scenario import sled_run
+    from .sim.stream import RigSender, rig_frames
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    say = lambda m: print(f"[demo {time.perf_counter() - t0:5.1f} s] {m}", file=sys.stderr, flush=True)  # noqa: E731
+    say(f"1/5 simulating a sled run: {speed} m/s, {field} field, seed {seed}")
+    run = sled_run(speed, field, seed=seed)
+    say(f"    collision at {run.truth.v_collision:.2f} m/s, {len(run.raw.sample_time_us):,} ticks at 1 kHz, 2 links")
+    # The fusion node's onboard filter. The tuning is the accuracy benchmark's choice for this
+    # method (docs/accuracy/table.md).
+    tuning = {"torque_psd_N2m2s": 0.01, "mag_noise_uT": 6.0, "mag_b_noise_uT": 6.0}
+    say(f"2/5 running the node's filter ({method}) on the raw samples")
+    res = run_ekf(run.raw, run.rig, run.suite, method, tuning)
+    frames = rig_frames(run, state=res.raw_out)
+    say(f"3/5 streaming {len(frames):,} frames (RAW, STATE, SYNC, STATUS) over a virtual CAN bus into a session")
+    session = out_dir / "session"
+    if (session / "raw.log").exists():
+        (session / "raw.log").unlink()
+    rx = can.Bus(interface="virtual", channel="linkfuse-demo")
+    tx = can.Bus(interface="virtual", channel="linkfuse-demo", preserve_timestamps=True)
+    sender = RigSender(tx, frames, start_delay_s=0.3)
+    sender.start()
+    try:
+        summary = capture(rx, session, quiet=True, discover_s=0.2, stop_when=lambda: not sender.is_alive())
+    finally:
+        rx.shutdown()
+        tx.shutdown()
+    lost = sum(v["lost"] for v in summary["loss"].values())
+    say(f"    session {session}: {summary['raw_samples']:,} samples, {summary['state_samples']:,} states, {lost} lost")
+    say("4/5 writing the simulated OptiTrack export (Motive 1.23, 240 Hz, clock offset 137 ms, a few gaps)")
+    take = write_motive_csv(out_dir / "optitrack_take.csv", run.truth, rate_hz=240.0, clock_offset_s=0.137, seed=seed)
+    say("5/5 comparing the node's fused angles with OptiTrack")
+    c = compare(session, take, out_dir / "report", progress=lambda m: say("    " + m))
+    print()
+    print("joint   RMSE (deg)   max error (deg)")
+    for j, (r, m) in enumerate(zip(c.rmse_deg, c.max_err_deg)):
+        print(f"q{j + 1}      {r:8.2f}      {m:8.2f}")
+    print(f"clock offset found: {c.clock_offset_s * 1e3:+.1f} ms (simulated: +137.0 ms)")
+    print(f"report: {c.report_dir}/summary.md")
+    return 0
