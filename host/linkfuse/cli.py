@@ -54,6 +54,9 @@ def _bench(args: argparse.Namespace) -> int:
     if args.what == "protocol":
         from .bench.protocol_bench import main as bench_main
         return bench_main(frames=args.frames)
+    if args.what == "refuse":
+        from .bench.refuse_bench import main as bench_main
+        return bench_main()
     if args.what == "capture":
         from .bench.capture_bench import main as bench_main
         return bench_main(frames=args.frames)
@@ -84,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     b.set_defaults(func=_bus_budget)
 
     be = sub.add_parser("bench", help="benchmarks that print what they measure")
-    be.add_argument("what", choices=["protocol", "accuracy", "capture"])
+    be.add_argument("what", choices=["protocol", "accuracy", "capture", "refuse"])
     be.add_argument("--frames", type=int, default=1_000_000, help="protocol: frames in the recording")
     be.add_argument("--out", default="docs/accuracy", help="accuracy: output folder (table, figures)")
     be.add_argument("--seeds", type=int, default=3, help="accuracy: seeds per speed and field")
@@ -115,6 +118,20 @@ def main(argv: list[str] | None = None) -> int:
     cp.add_argument("--links", default="Link1,Link2", help="rigid bodies of the links, base to tip")
     cp.add_argument("--base", default="Platform", help="rigid body of the base ('' for none)")
     cp.set_defaults(func=_compare)
+
+    rf = sub.add_parser("refuse", help="re-run the firmware's filter (and an RTS smoother) on a session's raw samples")
+    rf.add_argument("session")
+    rf.add_argument("--config", default=None, help="JSON: filter_params, tuning, calibration, method")
+    rf.add_argument("--method", default="conventional", choices=["conventional", "dmf", "proposed"])
+    rf.add_argument("--take", default=None, help="OptiTrack export to compare onboard, offline and smoothed with")
+    rf.add_argument("--out", default=None)
+    rf.set_defaults(func=lambda a: __import__("linkfuse.analysis.refuse", fromlist=["main"]).main(
+        a.session, a.config, a.method, a.take, a.out))
+
+    cb = sub.add_parser("calibrate", help="magnetometer ellipsoid fit and gyro bias from a recorded session")
+    cb.add_argument("session")
+    cb.add_argument("--out", default=None, help="rig configuration (JSON) to write the calibration into")
+    cb.set_defaults(func=lambda a: __import__("linkfuse.analysis.calibrate", fromlist=["main"]).main(a.session, a.out))
 
     args = ap.parse_args(argv)
     return int(args.func(args) or 0)

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
 
 def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform", seed: int = 0,
@@ -45,8 +46,13 @@ def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform
     tx = can.Bus(interface="virtual", channel="linkfuse-demo", preserve_timestamps=True)
     sender = RigSender(tx, frames, start_delay_s=0.3)
     sender.start()
+    # The rig configuration the capture records: what the node's filter ran with (calibration of
+    # each magnetometer, the method and its tuning), so `linkfuse refuse` can re-run it exactly.
+    rig_cfg = {"method": method, "tuning": tuning,
+               "calibration": [{k: {kk: np.asarray(vv).tolist() for kk, vv in v.items()} for k, v in c.items()}
+                               for c in run.raw.calibration]}
     try:
-        summary = capture(rx, session, quiet=True, discover_s=0.2, stop_when=lambda: not sender.is_alive())
+        summary = capture(rx, session, quiet=True, discover_s=0.2, stop_when=lambda: not sender.is_alive(), rig=rig_cfg)
     finally:
         rx.shutdown()
         tx.shutdown()

@@ -212,7 +212,7 @@ struct PyFilter {
   // A whole recording in C++: arrays (T, N, 3), flags (T, N), dt (T,). Returns x (T, D),
   // P diagonal (T, D), status (T,), and, with store_covariance, full P (T, D, D).
   nb::dict runBatch(Arr<const double> g, Arr<const double> a, Arr<const double> ma, Arr<const double> mb,
-                    Arr<const uint8_t> fl, Arr<const double> dt, bool store_covariance) {
+                    Arr<const uint8_t> fl, Arr<const double> dt, bool store_covariance, bool store_smoother) {
     const size_t T = dt.shape(0);
     const size_t w3[3] = {T, N, 3}, w2[2] = {T, N}, w1[1] = {T};
     checkShape("dt", dt, 1, w1);
@@ -224,12 +224,28 @@ struct PyFilter {
     double* x = new double[T * D];
     double* pd = new double[T * D];
     uint32_t* st = new uint32_t[T];
+    if (store_smoother) store_covariance = true;
     double* pf = store_covariance ? new double[T * D * D] : nullptr;
+    constexpr int D2 = 2 * N;
+    double* xp = store_smoother ? new double[T * D] : nullptr;       // prior mean
+    double* pp = store_smoother ? new double[T * D * D] : nullptr;   // prior covariance
+    double* phi = store_smoother ? new double[T * D2 * D2] : nullptr;  // transition of [q; qd]
     {
       nb::gil_scoped_release release;
       for (size_t k = 0; k < T; ++k) {
         const size_t o = k * N * 3;
-        ekf.step(sampleAt(g.data() + o, a.data() + o, ma.data() + o, mb.data() + o, fl.data() + k * N), S(dt.data()[k]));
+        ekf.beginStep();
+        ekf.predict(S(dt.data()[k]));
+        if (store_smoother) {
+          for (int i = 0; i < D; ++i) {
+            xp[k * D + i] = double(ekf.x()(i));
+            for (int j = 0; j < D; ++j) pp[(k * D + i) * D + j] = double(ekf.P()(i, j));
+          }
+          for (int i = 0; i < D2; ++i)
+            for (int j = 0; j < D2; ++j)
+              phi[(k * D2 + i) * D2 + j] = ekf.predictedThisStep() ? double(ekf.lastTransition()(i, j)) : double(i == j);
+        }
+        ekf.update(sampleAt(g.data() + o, a.data() + o, ma.data() + o, mb.data() + o, fl.data() + k * N));
         for (int i = 0; i < D; ++i) {
           x[k * D + i] = double(ekf.x()(i));
           pd[k * D + i] = double(ekf.P()(i, i));
@@ -246,6 +262,11 @@ struct PyFilter {
     out["P_diag"] = nb::ndarray<nb::numpy, double, nb::ndim<2>>(pd, {T, size_t(D)}, own(pd));
     out["status"] = nb::ndarray<nb::numpy, uint32_t, nb::ndim<1>>(st, {T}, own(st));
     if (pf) out["P"] = nb::ndarray<nb::numpy, double, nb::ndim<3>>(pf, {T, size_t(D), size_t(D)}, own(pf));
+    if (store_smoother) {
+      out["x_prior"] = nb::ndarray<nb::numpy, double, nb::ndim<2>>(xp, {T, size_t(D)}, own(xp));
+      out["P_prior"] = nb::ndarray<nb::numpy, double, nb::ndim<3>>(pp, {T, size_t(D), size_t(D)}, own(pp));
+      out["Phi"] = nb::ndarray<nb::numpy, double, nb::ndim<3>>(phi, {T, size_t(D2), size_t(D2)}, own(phi));
+    }
     return out;
   }
 
@@ -296,7 +317,7 @@ void bindFilter(nb::module_& m, const char* name) {
       .def("step", &PF::step, nb::arg("gyro"), nb::arg("accel"), nb::arg("mag_a"), nb::arg("mag_b"),
            nb::arg("flags"), nb::arg("dt_s"))
       .def("run_batch", &PF::runBatch, nb::arg("gyro"), nb::arg("accel"), nb::arg("mag_a"), nb::arg("mag_b"),
-           nb::arg("flags"), nb::arg("dt_s"), nb::arg("store_covariance") = false)
+           nb::arg("flags"), nb::arg("dt_s"), nb::arg("store_covariance") = false, nb::arg("store_smoother") = false)
       .def("set_mag_reference",
            [](PF& f, int link, double mx, double my, double var) {
              if (link < 0 || link >= N) throw std::invalid_argument("link out of range");

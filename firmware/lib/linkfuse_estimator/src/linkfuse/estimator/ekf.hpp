@@ -136,11 +136,21 @@ class PlanarEkf {
   }
 
   void step(const Sample<N, S>& sample, S dt_s) {
-    status_ = 0;
-    ++counters_.steps;
+    beginStep();
     predict(dt_s);
     update(sample);
   }
+
+  // step() in parts, for callers that need the prior (the host's smoother): beginStep(),
+  // predict(), read x()/P() and lastTransition(), then update().
+  void beginStep() {
+    status_ = 0;
+    ++counters_.steps;
+    predicted_ = false;
+  }
+  // d[q; qd]_{k+1} / d[q; qd]_k of the last successful predict (identity before any).
+  const Mat<S, Layout::kDyn, Layout::kDyn>& lastTransition() const { return rk4_.Phi; }
+  bool predictedThisStep() const { return predicted_; }
 
   // Process model: RK4 of the free chain dynamics, P = Phi P Phi^T + Q on [q; qd], cross terms
   // with biases and clones propagated, bias random walk. Q: discreteProcessNoise().
@@ -159,6 +169,7 @@ class PlanarEkf {
       return;
     }
     x_.template head<D2>() = rk4_.z;
+    predicted_ = true;
     const Mat<S, D2, D2> pdd = P_.template topLeftCorner<D2, D2>();
     P_.template topLeftCorner<D2, D2>() =
         rk4_.Phi * pdd * rk4_.Phi.transpose() +
@@ -431,6 +442,7 @@ class PlanarEkf {
   StateCov P_ = StateCov::Zero();
   std::array<MagReference<N, S>, N> mag_ref_{};
   std::uint32_t status_ = 0;
+  bool predicted_ = false;
   Counters counters_{};
   S nis_[int(UpdateKind::kCount)] = {};
   int nis_dim_[int(UpdateKind::kCount)] = {};

@@ -1,0 +1,110 @@
+"""Offline re-fusion and the RTS smoother.
+
+Conventions: N = 2, 1 kHz, state [q, qd, b_g, phi]. What this proves: re-running the firmware's
+filter on a captured session reproduces the node's onboard STATE (the same C++ code, to the STATE
+quantisation); the smoother reduces the error on data that meets the filter's assumptions (truth
+drawn from the process model, white sensor noise); the ellipsoid fit recovers known hard- and
+soft-iron parameters; the rest detector finds the latched phase.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from linkfuse import _core
+from linkfuse.analysis.calibrate import fit_ellipsoid, rest_mask
+from linkfuse.analysis.refuse import refuse, rts_smooth
+from linkfuse.cli import main as cli_main
+from linkfuse.reference import ReferenceEkf
+
+
+def synthetic(T=3000, seed=0):
+    """Truth from the filter's own process model (numpy reference), gyro and magnetometer readings
+    with the filter's noise model."""
+    p = _core.default_params(2)
+    p["sensors"] = dict(p["sensors"], accel=False, mag_model="initial", mag_source="single", clamp_joint_limits=False)
+    p["torque_psd_N2m2s"] = 2e-3
+    ref = ReferenceEkf(p)
+    rng = np.random.default_rng(seed)
+    z = np.array([-np.pi / 2, 0.0, 3.0, -2.0])
+    dt = 1e-3
+    zs, g, m = [], np.zeros((T, 2, 3)), np.zeros((T, 2, 3))
+    field = np.array([20.0, 5.0])
+    for k in range(T):
+        Minv = np.linalg.inv(ref.mass(z[:2]))
+        W = p["torque_psd_N2m2s"] * Minv @ Minv.T
+        Q = np.block([[dt ** 3 / 3 * W, dt ** 2 / 2 * W], [dt ** 2 / 2 * W, dt * W]])
+        z = ref.rk4(z, dt) + np.linalg.cholesky(Q + 1e-18 * np.eye(4)) @ rng.normal(size=4)
+        zs.append(z.copy())
+        th = np.cumsum(z[:2])
+        w = np.cumsum(z[2:])
+        for i in range(2):
+            g[k, i, 2] = w[i] + rng.normal(0, p["gyro_noise_rad_s"])
+            c, s = np.cos(th[i]), np.sin(th[i])
+            m[k, i, :2] = np.array([c * field[0] + s * field[1], -s * field[0] + c * field[1]]) + rng.normal(0, p["mag_noise_uT"], 2)
+    zs = np.array(zs)
+    a = np.zeros((T, 2, 3))
+    fl = np.full((T, 2), _core.SAMPLE_GYRO | _core.SAMPLE_MAG_A, np.uint8)
+    return p, zs, (g, a, m, np.zeros_like(m), fl, np.full(T, dt)), field
+
+
+def test_rts_smoother_reduces_error_on_model_consistent_data():
+    p, zs, inputs, field = synthetic()
+    p["sigma0_angle_rad"] = 0.01
+    f = _core.PlanarEkf2(p)
+    for i in range(2):
+        f.set_mag_reference(i, field[0], field[1], 0.0)
+    out = f.run_batch(*inputs, store_smoother=True)
+    xs, var_s = rts_smooth(out, 2)
+    e_f = np.sqrt(np.mean((out["x"][:, :4] - zs) ** 2, axis=0))
+    e_s = np.sqrt(np.mean((xs[:, :4] - zs) ** 2, axis=0))
+    assert np.all(e_s < 0.8 * e_f), (e_f, e_s)
+    # and its variances shrink where it has more data (all but the last step)
+    assert np.all(var_s[:-1, :4] <= out["P_diag"][:-1, :4] * (1 + 1e-9))
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demo")
+    assert cli_main(["demo", "--out", str(d), "--speed", "1.43", "--field", "uniform"]) == 0
+    return d
+
+
+def test_refuse_reproduces_the_onboard_filter(demo_dir):
+    import json
+    man = json.loads((demo_dir / "session" / "manifest.json").read_text())
+    r = refuse(demo_dir / "session", method=man["rig"]["method"], calibration=man["rig"]["calibration"],
+               tuning=man["rig"]["tuning"])
+    assert r.q_onboard is not None
+    assert np.max(np.abs(r.q_filter - r.q_onboard)) < 2e-4  # STATE carries angles at 1e-4 rad
+    assert cli_main(["refuse", str(demo_dir / "session"), "--take", str(demo_dir / "optitrack_take.csv")]) == 0
+
+
+def test_ellipsoid_fit_recovers_hard_and_soft_iron():
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(3000, 3))
+    m = 48.0 * u / np.linalg.norm(u, axis=1, keepdims=True)  # all orientations, |B| = 48 uT
+    C = np.array([[1.05, 0.02, -0.01], [0.02, 0.97, 0.015], [-0.01, 0.015, 1.01]])
+    offset = np.array([12.0, -30.0, 7.5])
+    z = m @ C.T + offset + rng.normal(0, 0.3, m.shape)
+    fit = fit_ellipsoid(z)
+    assert np.allclose(fit["offset_uT"], offset, atol=0.15)
+    m_hat = (z - fit["offset_uT"]) @ np.asarray(fit["matrix"]).T
+    assert np.std(np.linalg.norm(m_hat, axis=1)) < 0.4
+    # A undoes C up to a rotation: A C is orthogonal times the field scale
+    AC = np.asarray(fit["matrix"]) @ C
+    assert np.allclose(AC.T @ AC / np.mean(np.diag(AC.T @ AC)), np.eye(3), atol=0.01)
+    assert fit["coverage"] > 0.9
+
+
+def test_rest_detector_finds_the_latched_phase(demo_dir):
+    from linkfuse.capture.session import load_table
+    raw = load_table(demo_dir / "session", "raw_samples")
+    sel = raw["node"] == 1
+    g = np.stack([raw[f"gyro_{a}"][sel] for a in "xyz"], axis=1)
+    a = np.stack([raw[f"accel_{a}"][sel] for a in "xyz"], axis=1)
+    rest = rest_mask(g, a)
+    t = raw["sample_time_us"][sel] * 1e-6
+    assert rest[(t > 0.1) & (t < 0.4)].mean() > 0.9   # latched
+    assert rest[(t > 1.3) & (t < 1.5)].mean() < 0.1   # swinging
