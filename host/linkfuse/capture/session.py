@@ -123,7 +123,7 @@ def build_tables(session_dir: str | Path, decoder: BatchDecoder | None = None, p
     if unknown:
         events["t"].append(float("nan")); events["kind"].append("unknown_id"); events["node"].append(-1)
         events["link"].append(-1); events["count"].append(unknown)
-    pq.write_table(_table(raw.samples), d / "raw_samples.parquet", compression="lz4")
+    pq.write_table(_table(raw.samples), d / "raw_samples.parquet", compression="none")
     pq.write_table(_table(state), d / "state.parquet", compression="lz4")
     pq.write_table(_table(status), d / "status.parquet")
     pq.write_table(pa.table({k: np.asarray(v) for k, v in events.items()}), d / "events.parquet")

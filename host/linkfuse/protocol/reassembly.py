@@ -149,20 +149,24 @@ def _arrived_after_newer(u: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 def _group_stats(key: np.ndarray, epoch: np.ndarray, u: np.ndarray, dup: np.ndarray, reordered: np.ndarray,
                  resets: np.ndarray, frames_per_key: dict[int, int]) -> dict[tuple[int, int], LinkStats]:
+    """Per (node, link) counts; the arrays are sorted by (key, epoch, u)."""
     stats: dict[tuple[int, int], LinkStats] = {}
-    for k in np.unique(key):
-        sel = key == k
-        st = LinkStats(frames=frames_per_key.get(int(k), int(sel.sum())))
-        keep = sel & ~dup
+    if len(key) == 0:
+        return stats
+    bounds = np.flatnonzero(np.r_[True, key[1:] != key[:-1], True])
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        k = int(key[a])
+        keep = ~dup[a:b]
+        ep, uu = epoch[a:b][keep], u[a:b][keep]
+        st = LinkStats(frames=frames_per_key.get(k, b - a))
         st.samples = int(keep.sum())
-        st.duplicates = int((sel & dup).sum())
-        st.reordered = int((sel & reordered).sum())
-        ep = epoch[keep]
-        for e in np.unique(ep):
-            uu = u[keep][ep == e]
-            st.lost += int(uu.max() - uu.min() + 1 - len(uu))
-        st.resets = int((sel & resets).sum()) - 1
-        stats[(int(k) // 8, int(k) % 8)] = st
+        st.duplicates = int((b - a) - st.samples)
+        st.reordered = int(reordered[a:b].sum())
+        eb = np.flatnonzero(np.r_[True, ep[1:] != ep[:-1], True])  # epochs are contiguous, u sorted
+        for c, d_ in zip(eb[:-1], eb[1:]):
+            st.lost += int(uu[d_ - 1] - uu[c] + 1 - (d_ - c))
+        st.resets = int(resets[a:b].sum()) - 1
+        stats[(k // 8, k % 8)] = st
     return stats
 
 
@@ -171,6 +175,9 @@ def reassemble_raw(frames: Frames, decoder: BatchDecoder | None = None, window: 
     """Complete RAW samples from CAN FD frames and classic fragments of a whole recording."""
     decoder = decoder or BatchDecoder()
     parts = [_reassemble_fd(frames, decoder, window, reset_times), _reassemble_classic(frames, decoder, window, reset_times)]
+    parts = [p for p in parts if len(p.samples["seq"])] or parts[:1]
+    if len(parts) == 1:  # one kind of bus: already in (node, link, epoch, seq) order
+        return parts[0]
     samples = {c: np.concatenate([p.samples[c] for p in parts]) for c in parts[0].samples}
     order = np.lexsort((samples["seq"], samples["epoch"], samples["link"], samples["node"]))
     samples = {c: v[order] for c, v in samples.items()}
