@@ -149,3 +149,80 @@ def test_candump_reader_fast_path_equals_python_can(run, tmp_path):
             assert bytes(fast.data[i, : fast.length[i]]) == bytes(ref[i].data)
             assert fast.fd[i] == ref[i].is_fd
     assert fast.error[-1]
+
+
+class _FailingBus(can.BusABC):
+    """Delivers some frames, then behaves like an adapter that was unplugged."""
+
+    def __init__(self, frames, fail_after: int, **kw):
+        self._frames = iter(frames)
+        self._left = fail_after
+        self.channel_info = "failing test bus"
+        super().__init__(channel="x", **kw)
+
+    def _recv_internal(self, timeout):
+        if self._left <= 0:
+            raise can.CanOperationError("USB adapter disconnected")
+        self._left -= 1
+        t, fid, data, fd = next(self._frames)
+        return can.Message(timestamp=t, arbitration_id=fid, data=data, is_fd=fd, is_extended_id=False), False
+
+    def send(self, msg, timeout=None):
+        pass
+
+
+def test_an_adapter_that_disappears_stops_the_capture_with_a_message_and_keeps_the_session(run, tmp_path):
+    frames = rig_frames(run)
+    bus = _FailingBus(frames, fail_after=3000)
+    summary = capture(bus, tmp_path / "gone", quiet=True, duration=10.0, discover_s=0.1)
+    assert "bus error" in summary["stop_reason"] and "disconnected" in summary["stop_reason"]
+    assert summary["frames"] == 3000
+    assert load_table(tmp_path / "gone", "raw_samples")["seq"].size > 0
+
+
+def test_a_full_disk_stops_the_capture_with_a_message(run, tmp_path, monkeypatch):
+    from linkfuse.capture import candump as cd
+
+    frames = rig_frames(run)[:3000]
+    real_write = cd.CandumpWriter.write
+    calls = {"n": 0}
+
+    def write(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] > 1000:
+            raise OSError(28, "No space left on device")
+        return real_write(self, *a, **k)
+    monkeypatch.setattr(cd.CandumpWriter, "write", write)
+    path = tmp_path / "src.log"
+    w = CandumpWriter(path)
+    for f in frames:
+        real_write(w, *f)
+    w.close()
+    bus = LogReplayBus(str(path))
+    summary = capture(bus, tmp_path / "full", quiet=True, discover_s=0.1)
+    bus.shutdown()
+    assert "No space left on device" in summary["stop_reason"]
+    assert 900 <= summary["frames"] <= 1000  # what reached the disk is readable
+
+
+def test_error_frames_are_counted_and_recorded(run, tmp_path):
+    frames = rig_frames(run)[:2000]
+    rx = can.Bus(interface="virtual", channel="errs")
+    tx = can.Bus(interface="virtual", channel="errs", preserve_timestamps=True)
+
+    def send():
+        time.sleep(0.2)
+        for i, (t, fid, data, fd) in enumerate(frames):
+            tx.send(can.Message(timestamp=t, arbitration_id=fid, data=data, is_fd=fd, is_extended_id=False))
+            if i % 500 == 0:  # a bus-off / error passive report from the adapter
+                tx.send(can.Message(timestamp=t, arbitration_id=0x40, data=bytes(8), is_error_frame=True,
+                                    is_extended_id=False))
+    import threading
+    th = threading.Thread(target=send)
+    th.start()
+    summary = capture(rx, tmp_path / "e", quiet=True, discover_s=0.1, stop_when=lambda: not th.is_alive())
+    rx.shutdown()
+    tx.shutdown()
+    assert summary["error_frames"] == 4
+    ev = load_table(tmp_path / "e", "events")
+    assert (ev["kind"] == "error_frame").sum() == 4
