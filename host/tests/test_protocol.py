@@ -19,7 +19,6 @@ from linkfuse.protocol import Frames, StreamReassembler
 from linkfuse.protocol.budget import BusConfig, bus_load
 from linkfuse.cli import main as cli_main
 
-from conftest import frames_from
 
 
 def load_vectors():
@@ -65,7 +64,7 @@ def test_vector_cantools_both_ways(protocol, vec):
 def test_vectors_batch_decoder(protocol, decoder):
     for name, fid, length, data, values in VECTORS:
         m = protocol.by_name[name]
-        f = frames_from([(0.0, fid, data, m.is_fd)])
+        f = Frames.from_rows([(0.0, fid, data, m.is_fd)])
         muxer = next((s for s in m.signals if s.is_multiplexer), None)
         if muxer is None:
             got = decoder.decode(f, name)
@@ -112,7 +111,7 @@ def test_batch_decoder_equals_cantools_on_random_frames(protocol, decoder):
                 data = m.encode(vals, scaling=True, strict=True)
                 rows.append((0.0, fid, data, m.is_fd))
                 expect.append(m.decode(data, decode_choices=False))
-            f = frames_from(rows)
+            f = Frames.from_rows(rows)
             got = decoder.decode(f, m.name) if muxer is None else decoder.decode_mux(f, m.name)[mv]
             for k in expect[0]:
                 assert np.allclose(got[k], [e[k] for e in expect], rtol=1e-12, atol=1e-12), (m.name, mv, k)

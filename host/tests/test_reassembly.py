@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from linkfuse.protocol import StreamReassembler, reassemble_raw
+from linkfuse.protocol import Frames, StreamReassembler, reassemble_raw
 
-from conftest import frames_from
 
 
 def raw_values(seq, k, stale_bno=True, stale_lis=False):
@@ -62,7 +61,7 @@ def run_stream(rows, decoder, reset_hook=None):
 
 def test_fd_stream_losses_duplicates_reorder_wrap_reset(protocol, decoder):
     rows = fd_stream(protocol)
-    r = reassemble_raw(frames_from(rows), decoder)
+    r = reassemble_raw(Frames.from_rows(rows), decoder)
     s1, s2 = r.stats[(1, 0)], r.stats[(2, 1)]
     assert (s1.samples, s1.lost, s1.duplicates, s1.reordered, s1.resets) == (497, 3, 1, 1, 0)
     assert (s2.samples, s2.lost, s2.duplicates, s2.resets) == (500, 0, 0, 1)
@@ -77,7 +76,7 @@ def test_fd_stream_losses_duplicates_reorder_wrap_reset(protocol, decoder):
 
 def test_streaming_equals_batch_on_fd(protocol, decoder):
     rows = fd_stream(protocol)
-    r = reassemble_raw(frames_from(rows), decoder)
+    r = reassemble_raw(Frames.from_rows(rows), decoder)
     out, stats = run_stream(rows, decoder)
     got = sorted((o["node"], o["link"], o["epoch"], o["seq"], int(o["sample_time_us"])) for o in out)
     want = sorted(zip(r.samples["node"].tolist(), r.samples["link"].tolist(), r.samples["epoch"].tolist(),
@@ -116,7 +115,7 @@ def classic_stream(protocol, drop_all=(70,), drop_accel=(50,), dup_gyro=(60,)):
 
 def test_classic_fragments_missing_duplicate_and_lost_sample(protocol, decoder):
     rows = classic_stream(protocol)
-    r = reassemble_raw(frames_from(rows), decoder)
+    r = reassemble_raw(Frames.from_rows(rows), decoder)
     st = r.stats[(3, 0)]
     assert (st.samples, st.incomplete, st.duplicates) == (298, 1, 1)
     assert st.lost == 2  # one whole sample gone, one incomplete
@@ -131,7 +130,7 @@ def test_classic_fragments_missing_duplicate_and_lost_sample(protocol, decoder):
 
 def test_streaming_equals_batch_on_classic(protocol, decoder):
     rows = classic_stream(protocol)
-    r = reassemble_raw(frames_from(rows), decoder)
+    r = reassemble_raw(Frames.from_rows(rows), decoder)
     out, stats = run_stream(rows, decoder)
     assert sorted(int(o["sample_time_us"]) for o in out) == sorted(r.samples["sample_time_us"].tolist())
     a, b = stats[(3, 0)], r.stats[(3, 0)]
@@ -144,8 +143,8 @@ def test_a_reset_reported_by_status_splits_epochs_even_for_a_small_backward_jump
         seq = k if k < 60 else k - 50  # restarts at 10 after 59: within the window
         fid, data, fd = protocol.encode("RAW", raw_values(seq, k), 1, 0)
         rows.append((k * 1e-3, fid, data, fd))
-    plain = reassemble_raw(frames_from(rows), decoder)
+    plain = reassemble_raw(Frames.from_rows(rows), decoder)
     assert plain.stats[(1, 0)].duplicates > 0  # ambiguous without the STATUS report
-    told = reassemble_raw(frames_from(rows), decoder, reset_times={1: np.array([0.0595])})
+    told = reassemble_raw(Frames.from_rows(rows), decoder, reset_times={1: np.array([0.0595])})
     st = told.stats[(1, 0)]
     assert (st.samples, st.duplicates, st.resets, st.lost) == (100, 0, 1, 0)

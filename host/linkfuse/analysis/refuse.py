@@ -21,13 +21,9 @@ import numpy as np
 
 from .. import _core
 from ..capture.session import load_table
-from ..fusion import SENSOR_SETS, rig_params
+from ..fusion import _FILTERS, SENSOR_SETS, rig_params
 from ..sim.rig import RigSpec
-from ..sim.sensors import FLAG, SensorSuite
-
-_FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
-            5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
-
+from ..sim.sensors import SensorSuite
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed [q, qd, b_g] means (T, 3N) and variances (T, 3N) from run_batch(store_smoother=True)."""

@@ -59,6 +59,15 @@ class Frames:
             f.data[i, :k] = np.frombuffer(bytes(m.data), dtype=np.uint8)
         return f
 
+    @classmethod
+    def from_rows(cls, rows) -> Frames:
+        """From (t, id, data, is_fd) tuples."""
+        f = cls.empty(len(rows))
+        for i, (t, fid, data, fd) in enumerate(rows):
+            f.t[i], f.id[i], f.length[i], f.fd[i] = t, fid, len(data), fd
+            f.data[i, : len(data)] = np.frombuffer(bytes(data), np.uint8)
+        return f
+
     def select(self, mask: np.ndarray) -> Frames:
         return Frames(self.t[mask], self.id[mask], self.length[mask], self.fd[mask], self.data[mask], self.error[mask])
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.signal import lfilter
 
+from ..protocol.reassembly import FLAGS as RAW_FLAGS
 from .field import FieldModel
 from .rig import G, RigTruth
 
@@ -186,14 +187,25 @@ class RawRecording:
 
 
 # RAW flag bits (same order as the DBC and firmware RawFlags).
-FLAG = {name: 1 << i for i, name in enumerate(
-    ("accel_saturated", "gyro_saturated", "mag_bno_stale", "mag_a_stale", "mag_b_stale", "mag_a_saturated",
-     "mag_b_saturated", "fault_bno", "fault_mag_a", "fault_mag_b", "time_unsynced", "highg_present",
-     "highg_saturated"))}
+FLAG = {name: 1 << i for i, name in enumerate(RAW_FLAGS)}
 
 
 def _quant(x, lsb):
     return np.round(x / lsb) * lsb
+
+
+def _inertial_channel(rng, x_link, R, offset_sigma, scale_sigma, cross_sigma, bandwidth_hz, density, rng_limit,
+                      lsb, proto_lsb, fs, sample, T):
+    """One accelerometer or gyroscope triad: mounting -> scale/cross-axis -> offset -> bandwidth
+    -> white noise (density over the first-order noise bandwidth pi/2 fc) -> range clip
+    (saturation flagged) -> sensor LSB -> protocol LSB. Returns (offset, readings, saturated)."""
+    off = rng.normal(0, offset_sigma, 3)
+    mat = _error_matrix(rng, scale_sigma, cross_sigma)
+    x = _lowpass((x_link @ R) @ mat.T + off, bandwidth_hz, fs)
+    smp = sample(x) + rng.normal(0, density * np.sqrt(bandwidth_hz * np.pi / 2), (T, 3))
+    sat = np.any(np.abs(smp) >= rng_limit, axis=1)
+    smp = np.clip(smp, -rng_limit, rng_limit)
+    return off, _quant(_quant(smp, lsb), proto_lsb), sat
 
 
 def simulate_sensors(truth: RigTruth, field_model: FieldModel, suite: SensorSuite | None = None,
@@ -232,25 +244,13 @@ def simulate_sensors(truth: RigTruth, field_model: FieldModel, suite: SensorSuit
             return np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1], v[:, 2]], axis=1)
         f_link = to_link(f_w)
         w_link = np.stack([np.zeros_like(om[:, i]), np.zeros_like(om[:, i]), om[:, i]], axis=1)
-        # Accelerometer.
-        a_off = rng.normal(0, acc.offset_sigma_m_s2, 3)
-        a_mat = _error_matrix(rng, acc.scale_sigma, acc.cross_axis_sigma)
-        a_s = (f_link @ R_imu) @ a_mat.T + a_off
-        a_s = _lowpass(a_s, acc.bandwidth_hz, fs)
-        a_smp = sample(a_s) + rng.normal(0, acc.noise_density_m_s2_rtHz * np.sqrt(acc.bandwidth_hz * np.pi / 2), (T, 3))
-        sat = np.any(np.abs(a_smp) >= acc.range_m_s2, axis=1)
-        a_smp = np.clip(a_smp, -acc.range_m_s2, acc.range_m_s2)
-        out["accel"][:, i] = _quant(_quant(a_smp, acc.lsb_m_s2), PROTO_LSB["accel"])
+        a_off, out["accel"][:, i], sat = _inertial_channel(
+            rng, f_link, R_imu, acc.offset_sigma_m_s2, acc.scale_sigma, acc.cross_axis_sigma, acc.bandwidth_hz,
+            acc.noise_density_m_s2_rtHz, acc.range_m_s2, acc.lsb_m_s2, PROTO_LSB["accel"], fs, sample, T)
         flags[:, i] |= np.where(sat, FLAG["accel_saturated"], 0)
-        # Gyroscope.
-        g_off = rng.normal(0, gyr.offset_sigma_rad_s, 3)
-        g_mat = _error_matrix(rng, gyr.scale_sigma, gyr.cross_axis_sigma)
-        g_s = (w_link @ R_imu) @ g_mat.T + g_off
-        g_s = _lowpass(g_s, gyr.bandwidth_hz, fs)
-        g_smp = sample(g_s) + rng.normal(0, gyr.noise_density_rad_s_rtHz * np.sqrt(gyr.bandwidth_hz * np.pi / 2), (T, 3))
-        gsat = np.any(np.abs(g_smp) >= gyr.range_rad_s, axis=1)
-        g_smp = np.clip(g_smp, -gyr.range_rad_s, gyr.range_rad_s)
-        out["gyro"][:, i] = _quant(_quant(g_smp, gyr.lsb_rad_s), PROTO_LSB["gyro"])
+        g_off, out["gyro"][:, i], gsat = _inertial_channel(
+            rng, w_link, R_imu, gyr.offset_sigma_rad_s, gyr.scale_sigma, gyr.cross_axis_sigma, gyr.bandwidth_hz,
+            gyr.noise_density_rad_s_rtHz, gyr.range_rad_s, gyr.lsb_rad_s, PROTO_LSB["gyro"], fs, sample, T)
         flags[:, i] |= np.where(gsat, FLAG["gyro_saturated"], 0)
         # Magnetometers: field at each chip's own position.
         hard_iron = rng.normal(0, mag.mount_hard_iron_sigma_uT, 3)

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..protocol import default_protocol
+from ..protocol.reassembly import FLAGS as RAW_FLAGS
 from .scenario import SledRun
 
 FW_VERSION = (0, 1, 0)
@@ -31,9 +32,7 @@ def _raw_signals(run: SledRun, k: int, i: int, seq: int) -> dict:
     r = run.raw
     sig = {"seq": seq % 65536, "sample_time_us": int(r.sample_time_us[k]) % (1 << 32)}
     fl = int(r.flags[k, i])
-    for bit, name in enumerate(("accel_saturated", "gyro_saturated", "mag_bno_stale", "mag_a_stale", "mag_b_stale",
-                                "mag_a_saturated", "mag_b_saturated", "fault_bno", "fault_mag_a", "fault_mag_b",
-                                "time_unsynced", "highg_present", "highg_saturated")):
+    for bit, name in enumerate(RAW_FLAGS):
         sig[name] = (fl >> bit) & 1
     for name, arr in (("accel", r.accel), ("gyro", r.gyro), ("mag_bno", r.mag_bno), ("mag_a", r.mag_a), ("mag_b", r.mag_b)):
         for a, ax in enumerate("xyz"):
