@@ -22,4 +22,6 @@ nanobind_add_module(_core NB_STATIC src/core_binding.cpp)
 target_include_directories(_core PRIVATE ${LINKFUSE_ESTIMATOR_DIR})
 target_link_libraries(_core PRIVATE Eigen3::Eigen)
 target_compile_options(_core PRIVATE -O2 -Wall -Wextra)
+# The same product kernels as the MCU build (see types.hpp).
+target_compile_definitions(_core PRIVATE EIGEN_GEMM_TO_COEFFBASED_THRESHOLD=200)
 install(TARGETS _core LIBRARY DESTINATION linkfuse)

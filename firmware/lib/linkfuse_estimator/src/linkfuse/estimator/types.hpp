@@ -1,6 +1,13 @@
 // Fixed-size aliases used by the estimator. Everything is sized at compile time: no heap.
 #pragma once
 
+// Coefficient-based products for every size the filter uses (up to 36x36): Eigen's blocked GEMM
+// path carries a heap fallback that links malloc into MCU images even though fixed sizes never
+// reach it (checked with arm-none-eabi-nm, see DEVELOPERS.md). Must be seen before Eigen's own
+// headers: the build flags set it too.
+#ifndef EIGEN_GEMM_TO_COEFFBASED_THRESHOLD
+#define EIGEN_GEMM_TO_COEFFBASED_THRESHOLD 200
+#endif
 #include <Eigen/Core>
 
 namespace linkfuse::est {
