@@ -29,16 +29,17 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PY=$VENV/bin/python
 stamp=$VENV/.linkfuse-installed
-want="platformio==$PIO_VERSION"
-[ -f host/pyproject.toml ] && want="$want host"
-if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want $(cat host/pyproject.toml 2>/dev/null | md5sum)" ]; then
-  log "pip install platformio==$PIO_VERSION${want#platformio==$PIO_VERSION}"
+# Reinstall when the package's build inputs change (the extension compiles the estimator headers).
+inputs=$(cat host/pyproject.toml host/CMakeLists.txt host/src/*.cpp firmware/lib/linkfuse_estimator/src/linkfuse/estimator/*.hpp 2>/dev/null | md5sum)
+want="platformio==$PIO_VERSION host $inputs"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  log "pip install platformio==$PIO_VERSION and the host package"
   "$PY" -m pip install -q --upgrade pip >&2
   "$PY" -m pip install -q "platformio==$PIO_VERSION" >&2
   if [ -f host/pyproject.toml ]; then
     "$PY" -m pip install -q -e "host[test]" >&2 || { log "pip install -e host failed"; exit 1; }
   fi
-  echo "$want $(cat host/pyproject.toml 2>/dev/null | md5sum)" >"$stamp"
+  echo "$want" >"$stamp"
 fi
 PIO=$VENV/bin/pio
 export PY PIO
