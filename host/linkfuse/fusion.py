@@ -24,6 +24,8 @@ from .sim.rig import RigSpec
 from .sim.sensors import FLAG, RawRecording, SensorSuite, apply_calibration
 
 METHODS = ("conventional", "dmf", "proposed", "vqf")
+# Beyond the thesis (issue #8), first step: the same filters with rest-phase zeroing.
+REST_METHODS = ("conventional+rest", "dmf+rest", "proposed+rest", "control:gyro+accel+rest")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
 
@@ -62,6 +64,10 @@ SENSOR_SETS = {
     "dmf": dict(gyro=True, accel=True, mag_model="initial", mag_source="single", estimate_gyro_bias=True),
     "proposed": dict(gyro=True, accel=True, mag_model="previous", mag_source="pair", estimate_gyro_bias=True),
 }
+for _m in ("conventional", "dmf", "proposed"):
+    SENSOR_SETS[f"{_m}+rest"] = dict(SENSOR_SETS[_m], rest_zeroing=True)
+# Control: no magnetometer at all, so a gain can be attributed to the sensor that earned it.
+SENSOR_SETS["control:gyro+accel+rest"] = dict(SENSOR_SETS["dmf"], mag_model="none", rest_zeroing=True)
 
 # The tuning grids, 24 points for every method. EKF: process noise x magnetometer trust x
 # accelerometer trust (the datasheet noise, or 10x to let a filter discount accelerometer offsets;

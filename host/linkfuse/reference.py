@@ -158,7 +158,8 @@ class ReferenceEkf:
             H = -self.jac(lambda xx: self.gyro_innov(xx, z, g_ok), self.x)
             self.fuse(y, np.eye(n) * p["gyro_noise_rad_s"] ** 2, H, 0)
         if s["accel"] and a_ok.any():
-            a = [(R_imu[i] @ accel[i])[:2] for i in range(n)]
+            off = p.get("accel_offset_link_m_s2", [[0.0, 0.0]] * n)
+            a = [(R_imu[i] @ accel[i])[:2] - np.asarray(off[i]) for i in range(n)]
             rows = np.array([a_ok[i] and (i == 0 or a_ok[i - 1]) for i in range(n)])
             y = self.accel_terms(self.x, a)
             H = -self.jac(lambda xx: self.accel_terms(xx, a), self.x)

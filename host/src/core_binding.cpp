@@ -67,7 +67,7 @@ const char* magModelName(MagModel m) {
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
   X(gyro_bias_rw_rad_s_sqrt_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
-  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag)
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
 
@@ -80,6 +80,15 @@ nb::dict paramsToDict(const Params<N, S>& p) {
 #undef X
   d["mag_gate_action"] = p.mag_gate_action == GateAction::kSkip ? "skip" : "inflate";
   d["gate_max_consecutive"] = p.gate_max_consecutive;
+  d["rest_min_samples"] = p.rest_min_samples;
+  nb::list offs;
+  for (int i = 0; i < N; ++i) {
+    nb::list o;
+    o.append(double(p.accel_offset_link_m_s2[i].x()));
+    o.append(double(p.accel_offset_link_m_s2[i].y()));
+    offs.append(o);
+  }
+  d["accel_offset_link_m_s2"] = offs;
   nb::list links, imu, ma, mb;
   for (int i = 0; i < N; ++i) {
     nb::dict l;
@@ -102,6 +111,7 @@ nb::dict paramsToDict(const Params<N, S>& p) {
   s["mag_source"] = p.sensors.mag_source == MagSource::kSingle ? "single" : "pair";
   s["estimate_gyro_bias"] = p.sensors.estimate_gyro_bias;
   s["clamp_joint_limits"] = p.sensors.clamp_joint_limits;
+  s["rest_zeroing"] = p.sensors.rest_zeroing;
   d["sensors"] = s;
   return d;
 }
@@ -109,19 +119,27 @@ nb::dict paramsToDict(const Params<N, S>& p) {
 template <int N, typename S>
 Params<N, S> paramsFromDict(const nb::dict& d) {
   Params<N, S> p = sledRigParams<N, S>();
+  if (d.contains("n_links") && nb::cast<int>(d["n_links"]) != N)
+    throw std::invalid_argument("params are for " + std::to_string(nb::cast<int>(d["n_links"])) +
+                                " links, filter has " + std::to_string(N));
   for (auto [k, v] : d) {
     const std::string key = nb::cast<std::string>(k);
     bool known = key == "n_links" || key == "links" || key == "imu" || key == "mag_a" || key == "mag_b" ||
-                 key == "sensors" || key == "mag_gate_action" || key == "gate_max_consecutive";
+                 key == "sensors" || key == "mag_gate_action" || key == "gate_max_consecutive" ||
+                 key == "rest_min_samples" || key == "accel_offset_link_m_s2";
     if (key == "gate_max_consecutive") p.gate_max_consecutive = nb::cast<int>(v);
+    if (key == "rest_min_samples") p.rest_min_samples = nb::cast<int>(v);
+    if (key == "accel_offset_link_m_s2") {
+      nb::list l = nb::cast<nb::list>(v);
+      if (nb::len(l) != size_t(N)) throw std::invalid_argument("accel_offset_link_m_s2: one [x, y] per link");
+      for (int i = 0; i < N; ++i)
+        p.accel_offset_link_m_s2[i] << S(nb::cast<double>(l[i][0])), S(nb::cast<double>(l[i][1]));
+    }
 #define X(f) if (key == #f) { p.f = S(nb::cast<double>(v)); known = true; }
     LF_SCALARS(X)
 #undef X
     if (!known) throw std::invalid_argument("unknown filter parameter '" + key + "'");
   }
-  if (d.contains("n_links") && nb::cast<int>(d["n_links"]) != N)
-    throw std::invalid_argument("params are for " + std::to_string(nb::cast<int>(d["n_links"])) +
-                                " links, filter has " + std::to_string(N));
   if (d.contains("mag_gate_action")) {
     const std::string a = nb::cast<std::string>(d["mag_gate_action"]);
     if (a != "skip" && a != "inflate") throw std::invalid_argument("mag_gate_action: 'skip' or 'inflate'");
@@ -153,6 +171,7 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
     if (s.contains("accel")) p.sensors.accel = nb::cast<bool>(s["accel"]);
     if (s.contains("estimate_gyro_bias")) p.sensors.estimate_gyro_bias = nb::cast<bool>(s["estimate_gyro_bias"]);
     if (s.contains("clamp_joint_limits")) p.sensors.clamp_joint_limits = nb::cast<bool>(s["clamp_joint_limits"]);
+    if (s.contains("rest_zeroing")) p.sensors.rest_zeroing = nb::cast<bool>(s["rest_zeroing"]);
     if (s.contains("mag_model")) {
       const std::string m = nb::cast<std::string>(s["mag_model"]);
       if (m == "none") p.sensors.mag_model = MagModel::kNone;
@@ -287,6 +306,28 @@ struct PyFilter {
     for (int i = 0; i < D; ++i) x(i) = S(v.data()[i]);
     ekf.setMean(x);
   }
+  nb::dict restEstimate() const {
+    const auto& r = ekf.restEstimate();
+    nb::dict d;
+    d["done"] = r.done;
+    d["enough"] = r.enough;
+    d["samples"] = r.samples;
+    nb::list gb, ao, mm;
+    for (int i = 0; i < N; ++i) {
+      gb.append(double(r.gyro_bias_rad_s[i]));
+      nb::list a, m;
+      a.append(double(r.accel_offset_link_m_s2[i].x()));
+      a.append(double(r.accel_offset_link_m_s2[i].y()));
+      m.append(double(r.mag_mean_link_uT[i].x()));
+      m.append(double(r.mag_mean_link_uT[i].y()));
+      ao.append(a);
+      mm.append(m);
+    }
+    d["gyro_bias_rad_s"] = gb;
+    d["accel_offset_link_m_s2"] = ao;
+    d["mag_mean_link_uT"] = mm;
+    return d;
+  }
   nb::dict counters() const {
     const Counters& c = ekf.counters();
     nb::dict d;
@@ -335,6 +376,7 @@ void bindFilter(nb::module_& m, const char* name) {
       .def_prop_ro("P", &PF::P, nb::rv_policy::take_ownership)
       .def_prop_ro("status", [](const PF& f) { return f.ekf.status(); })
       .def_prop_ro("counters", &PF::counters)
+      .def_prop_ro("rest_estimate", &PF::restEstimate)
       .def("nis", [](const PF& f, int kind) {
              return std::make_pair(double(f.ekf.nis(UpdateKind(kind))), f.ekf.nisDof(UpdateKind(kind)));
            })
@@ -482,6 +524,8 @@ NB_MODULE(_core, m) {
   bits["predict_failed"] = uint32_t(kStatusPredictFailed);
   bits["mag_ref_captured"] = uint32_t(kStatusMagRefCaptured);
   bits["innovation_gated"] = uint32_t(kStatusInnovationGated);
+  bits["rest_collecting"] = uint32_t(kStatusRestCollecting);
+  bits["rest_zeroed"] = uint32_t(kStatusRestZeroed);
   m.attr("STATUS_BITS") = bits;
   m.attr("SAMPLE_GYRO") = int(kSampleGyro);
   m.attr("SAMPLE_ACCEL") = int(kSampleAccel);

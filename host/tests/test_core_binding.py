@@ -77,3 +77,21 @@ def test_float_build_is_available_and_close(run):
     xd = _core.PlanarEkf2(p).run_batch(*inputs)["x"]
     xf = _core.PlanarEkf2f(p).run_batch(*inputs)["x"]
     assert np.max(np.abs(xd[:, :2] - xf[:, :2])) < 2e-3
+
+
+def test_rest_phase_through_the_binding_finds_the_simulated_offsets(run):
+    p = rig_params(run.rig, run.suite)
+    p["sensors"] = {**p["sensors"], **SENSOR_SETS["dmf+rest"]}
+    f = _core.PlanarEkf2(p)
+    f.run_batch(*filter_inputs(run.raw))
+    r = f.rest_estimate
+    assert r["done"] and r["enough"]
+    assert 400 <= r["samples"] <= 1000  # the latched 0.5 s (the swing starts at the impact)
+    for i, sens in enumerate(run.raw.sensors):
+        # gyro z offset in the sensor frame ~ in the link frame (0.5 deg misalignment)
+        assert r["gyro_bias_rad_s"][i] == pytest.approx(sens.gyro_offset[2], abs=np.radians(0.1))
+        # the accelerometer's in-plane offset: its zero-g offset plus gravity through the mounting
+        # misalignment (the scale/cross-axis errors add ~1% of g)
+        expect = sens.accel_offset[:2] + (sens.R_link_imu.T @ np.array([0, 0, 9.80665]))[:2]
+        assert np.linalg.norm(np.array(r["accel_offset_link_m_s2"][i]) - expect) < 0.2
+    assert f.params["accel_offset_link_m_s2"] == r["accel_offset_link_m_s2"]

@@ -468,3 +468,64 @@ TEST_CASE("innovation gate: an outlier is rejected and counted; a persistent one
   open.step(s, 1e-3);
   CHECK((open.status() & kStatusGyroUsed));
 }
+
+TEST_CASE("rest phase: biases, accelerometer offsets and the magnetometer reference come from the rest") {
+  // GIVEN 0.5 s at rest with a gyro bias of 0.8 deg/s and an accelerometer offset of 50 mg on
+  // link 1, then a swing  WHEN rest zeroing is on  THEN at the first motion the filter reports
+  // and applies those means (within noise / sqrt(n)), and accelerometer updates start only then.
+  auto p = testParams(dmfSensorSet());
+  p.sensors.rest_zeroing = true;
+  ChainCoefficients<kN, double> cf;
+  cf.setup(p);
+  Ekf ekf;
+  ekf.setup(p);
+  std::mt19937 rng(21);
+  Truth<kN> t;
+  t.z << -M_PI / 2, 0, 0, 0;
+  t.bias << 0.8 * M_PI / 180, -0.3 * M_PI / 180;
+  const double offset_x = 0.05 * kGravity;
+  bool accel_before = false, zeroed_seen = false;
+  for (int k = 0; k < 700; ++k) {
+    if (k == 500) t.z(2) = 3.0;  // release
+    auto pq = p;
+    pq.torque_psd_N2m2s = 0;
+    pq.gyro_bias_rw_rad_s_sqrt_s = 0;
+    truthStep<kN>(pq, cf, t, 1e-3, rng);
+    auto s = makeSample<kN>(p, cf, t, rng);
+    s.accel_m_s2[0](0) += offset_x;
+    ekf.step(s, 1e-3);
+    if (k < 500) accel_before = accel_before || (ekf.status() & kStatusAccelUsed);
+    zeroed_seen = zeroed_seen || (ekf.status() & kStatusRestZeroed);
+  }
+  const auto& r = ekf.restEstimate();
+  CHECK_FALSE(accel_before);
+  CHECK(zeroed_seen);
+  REQUIRE(r.done);
+  CHECK(r.enough);
+  CHECK(r.samples == 500);
+  const double tol_g = 4 * p.gyro_noise_rad_s / std::sqrt(500.0);
+  CHECK(std::fabs(r.gyro_bias_rad_s[0] - t.bias(0)) < tol_g);
+  CHECK(std::fabs(r.gyro_bias_rad_s[1] - t.bias(1)) < tol_g);
+  CHECK(std::fabs(r.accel_offset_link_m_s2[0].x() - offset_x) < 4 * p.accel_noise_m_s2 / std::sqrt(500.0));
+  CHECK(std::fabs(ekf.x()(L::gyroBias(0)) - t.bias(0)) < 2 * tol_g);
+  CHECK(ekf.magReference(0).valid);
+}
+
+TEST_CASE("rest phase too short: nothing is applied and that is reported") {
+  auto p = testParams(dmfSensorSet());
+  p.sensors.rest_zeroing = true;
+  p.rest_min_samples = 1000;
+  Ekf ekf;
+  ekf.setup(p);
+  Sample<kN, double> s;
+  for (int i = 0; i < kN; ++i) {
+    s.flags[i] = kSampleGyro | kSampleAccel;
+    s.accel_m_s2[i] << 0.3, 0, 9.8;
+  }
+  for (int k = 0; k < 100; ++k) ekf.step(s, 1e-3);
+  s.gyro_rad_s[0](2) = 2.0;  // motion
+  ekf.step(s, 1e-3);
+  CHECK(ekf.restEstimate().done);
+  CHECK_FALSE(ekf.restEstimate().enough);
+  CHECK(ekf.params().accel_offset_link_m_s2[0].norm() == 0.0);
+}

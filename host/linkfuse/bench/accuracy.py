@@ -21,12 +21,20 @@ from pathlib import Path
 
 import numpy as np
 
-from ..fusion import METHODS, joint_rmse_deg, run_method, tune
+from ..fusion import METHODS as THESIS_METHODS
+from ..fusion import REST_METHODS, joint_rmse_deg, run_method, tune
+
+METHODS = THESIS_METHODS + REST_METHODS
 from ..sim.scenario import THESIS_SPEEDS, sled_run
 
 LABEL = {"conventional": "conventional (gyro + mag, initial ref.)", "dmf": "DMF (+ centripetal accel.)",
-         "proposed": "DMF + coupled pair + previous-step ref.", "vqf": "VQF per link (9D)"}
-COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple"}
+         "proposed": "DMF + coupled pair + previous-step ref.", "vqf": "VQF per link (9D)",
+         "conventional+rest": "conventional + rest-phase zeroing", "dmf+rest": "DMF + rest-phase zeroing",
+         "proposed+rest": "proposed + rest-phase zeroing",
+         "control:gyro+accel+rest": "control: gyro + DMF + rest zeroing, no magnetometer"}
+COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple",
+         "conventional+rest": "darkgreen", "dmf+rest": "saddlebrown", "proposed+rest": "darkred",
+         "control:gyro+accel+rest": "0.4"}
 TUNING_SEEDS = (1000, 1001)
 
 
@@ -62,7 +70,8 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
                                      max_err_q1_deg=float(np.max(np.abs(np.degrees(res.q[:, 0] - r.raw.truth_q[:, 0])))),
                                      max_err_q2_deg=float(np.max(np.abs(np.degrees(res.q[:, 1] - r.raw.truth_q[:, 1]))))))
                     per_sample = res.seconds / (len(r.raw.t_s) * r.raw.accel.shape[1])
-                    (cost_vqf if m == "vqf" else cost_ekf if m == "proposed" else []).append(per_sample)
+                    if m in ("vqf", "proposed"):
+                        (cost_vqf if m == "vqf" else cost_ekf).append(per_sample)
                     if seed == 0 and ((fld == "uniform" and v == 2.1) or (fld == "nonuniform" and v == 1.43)):
                         keep_runs.setdefault((fld, v), (r, {}))[1][m] = res
     summary = _summarise(rows, speeds, fields)
@@ -95,7 +104,7 @@ def _summarise(rows, speeds, fields):
 
 def _table_text(summary, speeds, fields) -> str:
     lines = ["joint-angle RMSE over the motion window, deg (mean +- std over seeds)", ""]
-    head = f"{'field':<11}{'speed':>6}  " + "".join(f"{m:>22}" for m in METHODS) + f"{'conv/proposed':>15}"
+    head = f"{'field':<11}{'speed':>6}  " + "".join(f"{m:>24}" for m in METHODS) + f"{'conv/proposed':>15}"
     lines.append(head)
     for fld in fields:
         for v in speeds:
@@ -106,7 +115,7 @@ def _table_text(summary, speeds, fields) -> str:
             c = summary[("conventional", fld, v)]
             p = summary[("proposed", fld, v)]
             ratio = (c["q1"] + c["q2"]) / (p["q1"] + p["q2"])
-            lines.append(f"{fld:<11}{v:>6.2f}  " + "".join(f"{x:>22}" for x in cells) + f"{ratio:>15.2f}")
+            lines.append(f"{fld:<11}{v:>6.2f}  " + "".join(f"{x:>24}" for x in cells) + f"{ratio:>15.2f}")
     lines.append("(each cell: q1 / q2)")
     return "\n".join(lines) + "\n"
 

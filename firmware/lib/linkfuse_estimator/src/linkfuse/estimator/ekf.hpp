@@ -38,6 +38,25 @@ enum StatusBits : std::uint32_t {
   kStatusPredictFailed = 1u << 11,  // mass matrix not positive definite: no predict
   kStatusMagRefCaptured = 1u << 12, // a magnetometer reference was taken this step
   kStatusInnovationGated = 1u << 13, // an update was rejected by the innovation gate
+  kStatusRestCollecting = 1u << 14,  // rest phase: averaging the sensors (no accelerometer update)
+  kStatusRestZeroed = 1u << 15,      // rest phase ended this step: biases, offsets, pose set
+};
+
+// What the rest phase estimated (reported once it is done).
+template <int N, typename S>
+struct RestEstimate {
+  RestEstimate() {
+    for (int i = 0; i < N; ++i) {
+      accel_offset_link_m_s2[i].setZero();
+      mag_mean_link_uT[i].setZero();
+    }
+  }
+  bool done = false;
+  bool enough = false;  // at least rest_min_samples at rest before the first motion
+  int samples = 0;
+  S gyro_bias_rad_s[N] = {};
+  Vec2<S> accel_offset_link_m_s2[N];
+  Vec2<S> mag_mean_link_uT[N];
 };
 
 struct Counters {
@@ -91,6 +110,13 @@ class PlanarEkf {
       coeffs_.R_link_mag_a[i] = params_.mag_a[i].R_link_sensor.template block<2, 2>(0, 0);
     counters_ = Counters{};
     for (int& r : gate_run_) r = 0;
+    rest_ = RestEstimate<N, S>{};
+    for (int i = 0; i < N; ++i) {
+      rest_sum_gyro_[i] = S(0);
+      rest_sum_accel_[i].setZero();
+      rest_sum_mag_[i].setZero();
+      rest_mag_count_[i] = 0;
+    }
     reset();
   }
 
@@ -189,6 +215,7 @@ class PlanarEkf {
   void update(const Sample<N, S>& s) {
     const SensorSet& ss = params_.sensors;
     clearNis();
+    const bool collecting = ss.rest_zeroing && !rest_.done && restStep(s);
     std::array<bool, N> gyro_ok{}, accel_ok{};
     Vec<S, N> gyro_z = Vec<S, N>::Zero();
     std::array<Vec2<S>, N> accel_xy{};
@@ -197,13 +224,13 @@ class PlanarEkf {
       gyro_ok[i] = usable(s.flags[i] & kSampleGyro, s.gyro_rad_s[i], coeffs_.gyro_sat_rad_s);
       accel_ok[i] = usable(s.flags[i] & kSampleAccel, s.accel_m_s2[i], coeffs_.accel_sat_m_s2);
       if (gyro_ok[i]) gyro_z(i) = r.row(2).dot(s.gyro_rad_s[i]);
-      if (accel_ok[i]) accel_xy[i] = (r * s.accel_m_s2[i]).template head<2>();
+      if (accel_ok[i]) accel_xy[i] = (r * s.accel_m_s2[i]).template head<2>() - params_.accel_offset_link_m_s2[i];
     }
     if (ss.gyro && any(gyro_ok)) {
       gyroMeasurement<N, S>(params_, x_, gyro_z, gyro_ok, meas_n_);
       if (fuse<N>(meas_n_, UpdateKind::kGyro)) status_ |= kStatusGyroUsed;
     }
-    if (ss.accel && any(accel_ok)) {
+    if (ss.accel && any(accel_ok) && !collecting) {
       if (accelMeasurement<N, S>(params_, coeffs_.chain, x_, accel_xy, accel_ok, meas_n_)) {
         if (fuse<N>(meas_n_, UpdateKind::kAccel)) status_ |= kStatusAccelUsed;
       } else {
@@ -264,6 +291,8 @@ class PlanarEkf {
     checkHealth();
     return true;
   }
+
+  const RestEstimate<N, S>& restEstimate() const { return rest_; }
 
   // Accessors.
   const StateVec& x() const { return x_; }
@@ -402,6 +431,72 @@ class PlanarEkf {
     ref.valid = true;
   }
 
+  // Rest phase: accumulate while every link's gyro reads below the threshold; at the first
+  // motion, apply the means. Returns true while still collecting.
+  bool restStep(const Sample<N, S>& s) {
+    bool at_rest = true;
+    for (int i = 0; i < N; ++i) {
+      const bool fresh = (s.flags[i] & kSampleGyro) && (s.flags[i] & kSampleAccel) && allFinite(s.gyro_rad_s[i]) &&
+                         allFinite(s.accel_m_s2[i]);
+      if (!fresh) return !rest_.done;  // no verdict on a tick without data
+      const S wz = params_.imu[i].R_link_sensor.row(2).dot(s.gyro_rad_s[i]);
+      at_rest = at_rest && std::fabs(wz) < params_.rest_rate_threshold_rad_s;
+    }
+    if (at_rest) {
+      for (int i = 0; i < N; ++i) {
+        const Mat3<S>& r = params_.imu[i].R_link_sensor;
+        rest_sum_gyro_[i] += r.row(2).dot(s.gyro_rad_s[i]);
+        rest_sum_accel_[i] += (r * s.accel_m_s2[i]).template head<2>();
+        Vec2<S> z;
+        S var;
+        if (magReading(s, i, z, var)) {
+          rest_sum_mag_[i] += z;
+          ++rest_mag_count_[i];
+        }
+      }
+      ++rest_.samples;
+      status_ |= kStatusRestCollecting;
+      return true;
+    }
+    finishRest();
+    return false;
+  }
+
+  void finishRest() {
+    rest_.done = true;
+    rest_.enough = rest_.samples >= params_.rest_min_samples;
+    status_ |= kStatusRestZeroed;
+    if (!rest_.enough) return;  // too short to trust: keep the configured values
+    const S n = S(rest_.samples);
+    for (int i = 0; i < N; ++i) {
+      rest_.gyro_bias_rad_s[i] = rest_sum_gyro_[i] / n;
+      rest_.accel_offset_link_m_s2[i] = rest_sum_accel_[i] / n;
+      params_.accel_offset_link_m_s2[i] = rest_.accel_offset_link_m_s2[i];
+      if (params_.sensors.estimate_gyro_bias)
+        setGyroBias(i, rest_.gyro_bias_rad_s[i], sq(params_.gyro_noise_rad_s) / n + sq(params_.gyro_bias_rw_rad_s_sqrt_s));
+      else
+        x_(Layout::gyroBias(i)) = S(0);
+      x_(Layout::angle(i)) = params_.links[i].q0_rad;
+      x_(Layout::rate(i)) = S(0);
+      if (rest_mag_count_[i] > 0) {
+        rest_.mag_mean_link_uT[i] = rest_sum_mag_[i] / S(rest_mag_count_[i]);
+        if (params_.sensors.mag_model == MagModel::kInitialReference) {
+          S theta0 = S(0);
+          for (int j = 0; j <= i; ++j) theta0 += params_.links[j].q0_rad;
+          setMagReference(i, rot2<S>(theta0) * rest_.mag_mean_link_uT[i],
+                          coeffs_.mag_var_a_uT2 / S(rest_mag_count_[i]));
+        }
+      }
+    }
+    // The pose is known (the rig rests on its stops); the rates are zero.
+    for (int i = 0; i < N; ++i) {
+      zeroRowCol(Layout::angle(i));
+      zeroRowCol(Layout::rate(i));
+      P_(Layout::angle(i), Layout::angle(i)) = sq(params_.sigma0_angle_rad);
+      P_(Layout::rate(i), Layout::rate(i)) = sq(params_.sigma0_rate_rad_s);
+    }
+  }
+
   void zeroRowCol(int k) {
     P_.row(k).setZero();
     P_.col(k).setZero();
@@ -441,6 +536,11 @@ class PlanarEkf {
   StateVec x_ = StateVec::Zero();
   StateCov P_ = StateCov::Zero();
   std::array<MagReference<N, S>, N> mag_ref_{};
+  RestEstimate<N, S> rest_{};
+  S rest_sum_gyro_[N] = {};
+  Vec2<S> rest_sum_accel_[N] = {};
+  Vec2<S> rest_sum_mag_[N] = {};
+  int rest_mag_count_[N] = {};
   std::uint32_t status_ = 0;
   bool predicted_ = false;
   Counters counters_{};

@@ -52,10 +52,18 @@ struct SensorSet {
   MagSource mag_source = MagSource::kCoupledPair;
   bool estimate_gyro_bias = true;
   bool clamp_joint_limits = true;
+  // Rest-phase zeroing: before the first motion the rig rests on its stops; the filter averages
+  // every sensor there, then (at the first motion) sets the gyro biases, the accelerometers'
+  // in-plane offsets and the magnetometer references from those means, and the pose to q0.
+  // Accelerometer updates wait for it.
+  bool rest_zeroing = false;
 };
 
 template <int N, typename S>
 struct Params {
+  Params() {
+    for (auto& v : accel_offset_link_m_s2) v.setZero();  // Eigen does not zero-initialise
+  }
   std::array<LinkParams<S>, N> links{};
   std::array<SensorMount<S>, N> imu{};    // accelerometer + gyroscope (BNO055)
   std::array<SensorMount<S>, N> mag_a{};  // magnetometer A (or the single one)
@@ -105,6 +113,14 @@ struct Params {
   S gate_sigma_accel = S(5);
   S gate_sigma_mag = S(5);
   int gate_max_consecutive = 50;
+
+  // Rest phase (used when sensors.rest_zeroing): the rig is at rest while every link's gyro z
+  // reads below rest_rate_threshold; zeroing needs at least rest_min_samples of it.
+  S rest_rate_threshold_rad_s = S(0.05);
+  int rest_min_samples = 200;
+  // Accelerometer in-plane offsets (link frame), subtracted from every reading; the rest phase
+  // writes its estimate here.
+  std::array<Vec2<S>, N> accel_offset_link_m_s2{};
 
   // Divergence guard: any state variance above this (or non-finite) resets the filter.
   S max_variance = S(1e6);
