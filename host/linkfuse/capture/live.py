@@ -86,8 +86,8 @@ class CaptureState:
     frames: int = 0
     unknown: int = 0
     error_frames: int = 0
-    bits: float = 0.0
-    last_bits: float = 0.0
+    busy_s: float = 0.0       # bus time of the frames received (worst-case stuffing)
+    last_busy_s: float = 0.0
     load: float = 0.0
     nodes: dict = field(default_factory=dict)          # node -> STATUS fields
     uptime: dict = field(default_factory=dict)
@@ -136,9 +136,9 @@ class CaptureListener(can.Listener):
             n = len(msg.data)
             if msg.is_fd:  # bus time of this frame, worst-case stuffing (seconds)
                 a, b = fd_bits_worst(n)
-                st.bits += a / self.nominal_bps + b / self.data_bps
+                st.busy_s += a / self.nominal_bps + b / self.data_bps
             else:
-                st.bits += classic_bits_worst(n) / self.nominal_bps
+                st.busy_s += classic_bits_worst(n) / self.nominal_bps
             if msg.is_error_frame:
                 st.error_frames += 1
                 return
@@ -187,8 +187,8 @@ class CaptureListener(can.Listener):
     def tick(self, dt: float) -> None:
         with self.lock:
             st = self.state
-            st.load = (st.bits - st.last_bits) / dt if dt > 0 else 0.0
-            st.last_bits = st.bits
+            st.load = (st.busy_s - st.last_busy_s) / dt if dt > 0 else 0.0
+            st.last_busy_s = st.busy_s
             for ll in st.links.values():
                 ll.rate_hz = (ll.samples - ll.last_samples) / dt if dt > 0 else 0.0
                 ll.last_samples = ll.samples

@@ -37,7 +37,6 @@ def _table(cols: dict[str, np.ndarray]) -> pa.Table:
 
 def status_table(frames: Frames, decoder: BatchDecoder) -> dict[str, np.ndarray]:
     pages = decoder.decode_mux(frames, "STATUS")
-    cols: dict[str, list] = {}
     n_total = sum(len(p["row"]) for p in pages.values())
     names = sorted({k for p in pages.values() for k in p if k not in ("row",)})
     out = {k: np.full(n_total, np.nan) for k in names}
@@ -49,7 +48,6 @@ def status_table(frames: Frames, decoder: BatchDecoder) -> dict[str, np.ndarray]
                 out[k][i:i + m] = p[k]
         i += m
     order = np.argsort(out["t"], kind="stable") if n_total else np.zeros(0, int)
-    del cols
     return {k: v[order] for k, v in out.items()}
 
 
