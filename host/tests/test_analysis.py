@@ -78,7 +78,9 @@ def test_reads_121_euler_metres(tmp_path):
     h[0] = h[0].replace("Format Version,1.23", "Format Version,1.21").replace("Take Notes,,", "")
     h[2] = h[2].replace(",Type,", ",,", 1)  # 1.21: the type row starts with ',,'
     h[6] = h[6].replace("Time (Seconds)", "Time")
+    h[0] = h[0].replace("06.23.40.520 PM", "06.23.40.520 午後")  # a localised, non-ASCII AM/PM marker
     take = read_motive_csv(_file(tmp_path, h, _rows(n, rot="euler", scale=1.0)))
+    assert take.start_time.endswith("午後")
     b = take.bodies["Arm: lower"]
     assert np.allclose(planar_heading(b), 0.01 * np.arange(n), atol=1e-6)
     assert np.allclose(b.pos_m[3], [0.1, 0.0, -0.2])
@@ -130,3 +132,33 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert len(rm) == 2 and all(r < 6.0 for r in rm)
     assert (tmp_path / "demo" / "report" / "angles.png").stat().st_size > 10_000
     assert "clock offset found: +137" in out or "clock offset found: +136" in out or "clock offset found: +138" in out
+
+
+def test_compare_recovers_an_injected_rigid_body_rotation_and_clock_offset(tmp_path):
+    """A Motive rigid body defined 5 deg off the link (its local frame turned about the up axis)
+    and a 211 ms clock offset: compare finds both and the remaining error is the filter's."""
+    import csv as _csv
+
+    from linkfuse.analysis.compare import compare
+    from linkfuse.demo import main as demo_main
+
+    assert demo_main(str(tmp_path / "d"), speed=1.83, field="uniform") == 0
+    from linkfuse.sim.scenario import sled_run
+    run = sled_run(1.83, "uniform", seed=0)
+    take = write_motive_csv(tmp_path / "take.csv", run.truth, rate_hz=240.0, clock_offset_s=0.211, seed=2)
+    rows = list(_csv.reader(take.open()))
+    off = np.radians(5.0)
+    for r in rows[7:]:
+        if r[18]:  # Link2's quaternion X,Y,Z,W at columns 18..21: compose with a 5 deg turn about Y
+            x, y, z, w = map(float, r[18:22])
+            c, s = np.cos(off / 2), np.sin(off / 2)
+            # q * q_off, q_off = (0, s, 0, c)
+            nx, ny, nz, nw = x * c - z * s, y * c + w * s, z * c + x * s, w * c - y * s
+            r[18:22] = [f"{v:.6f}" for v in (nx, ny, nz, nw)]
+    with open(take, "w", newline="") as f:
+        _csv.writer(f).writerows(rows)
+    c = compare(tmp_path / "d" / "session", take, tmp_path / "rep", progress=lambda m: None)
+    assert c.clock_offset_s == pytest.approx(0.211, abs=0.002)
+    assert c.frame_offset_deg[1] == pytest.approx(-5.0, abs=0.6)   # q2 = link2 - link1 carries the turn
+    assert abs(c.frame_offset_deg[0]) < 0.6
+    assert np.all(c.rmse_deg < 2.0)
