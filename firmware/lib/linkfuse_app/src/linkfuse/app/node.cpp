@@ -1,0 +1,272 @@
+#include "node.hpp"
+
+#include <cmath>
+#include <cstring>
+
+namespace linkfuse::app {
+
+namespace {
+
+void fnv(std::uint32_t& h, const void* p, std::size_t n) {
+  const auto* b = static_cast<const std::uint8_t*>(p);
+  for (std::size_t i = 0; i < n; ++i) {
+    h ^= b[i];
+    h *= 16777619u;
+  }
+}
+
+float bitsToFloat(std::uint32_t u) {
+  float f;
+  std::memcpy(&f, &u, sizeof f);
+  return f;
+}
+
+template <typename T>
+T sat(std::uint64_t v) {
+  const std::uint64_t mx = (std::uint64_t(1) << (8 * sizeof(T))) - 1;
+  return T(v > mx ? mx : v);
+}
+
+}  // namespace
+
+std::uint32_t NodeConfig::hash() const {
+  std::uint32_t h = 2166136261u;
+  fnv(h, &node_id, 1);
+  fnv(h, &local_links, 1);
+  fnv(h, &rate_hz, 2);
+  const std::uint8_t f[2] = {std::uint8_t(fd), std::uint8_t(fusion)};
+  fnv(h, f, 2);
+  fnv(h, &nominal_bps, 4);
+  fnv(h, &data_bps, 4);
+  fnv(h, &nodes_on_bus, 1);
+  fnv(h, chain_node, sizeof chain_node);
+  fnv(h, chain_link, sizeof chain_link);
+  return h;
+}
+
+bool NodeConfig::valid() const {
+  return node_id >= 1 && node_id <= LINKFUSE_MAX_NODE_ID && local_links <= kMaxLocalLinks && rate_hz >= 10 &&
+         rate_hz <= 5000 && nominal_bps >= 125000 && nodes_on_bus >= 1;
+}
+
+proto::BusConfig Node::busConfig(const NodeConfig& c) const {
+  proto::BusConfig b;
+  b.fd = c.fd;
+  b.nominal_bps = c.nominal_bps;
+  b.data_bps = c.fd ? c.data_bps : c.nominal_bps;
+  b.links = c.local_links * c.nodes_on_bus;  // every mount alike: the budget of the whole bus
+  b.sample_rate_hz = c.rate_hz;
+  b.state_joints = kChainLinks;
+  b.state_rate_hz = c.rate_hz;
+  b.nodes = c.nodes_on_bus;
+  b.sync_rate_hz = c.rate_hz;
+  return b;
+}
+
+double Node::busLoad() const { return proto::busLoadWorst(busConfig(cfg_)); }
+
+void Node::begin(std::uint8_t reset_cause) {
+  NodeConfig stored;
+  if (storage_.load(stored) && stored.valid()) cfg_ = stored;
+  boot_us_ = clock_.micros();
+  status_ = proto::Status{};
+  status_.reset_cause = reset_cause;
+  streaming_ = false;
+  setupFilter();
+}
+
+void Node::setupFilter() {
+  auto p = est::sledRigParams<kChainLinks, float>();
+  p.sensors = est::proposedSensorSet();
+  p.sensors.rest_zeroing = true;
+  ekf_.setup(p);
+  for (bool& h : have_) h = false;
+}
+
+bool Node::send(const CanFrame& f) {
+  if (can_.send(f)) return true;
+  status_.can_tx_overruns = sat<std::uint8_t>(std::uint64_t(status_.can_tx_overruns) + 1);
+  return false;
+}
+
+void Node::ack(const proto::Command& c, proto::AckResult r) {
+  proto::Ack a{c.opcode, c.token, std::uint8_t(r), cfg_.hash()};
+  CanFrame f;
+  if (proto::packAck(a, cfg_.node_id, f)) send(f);
+}
+
+void Node::handleCommand(const proto::Command& c) {
+  using proto::AckResult;
+  using proto::Opcode;
+  const auto op = Opcode(c.opcode);
+  const bool changes_config = op == Opcode::kSetRate || op == Opcode::kSetNodeId || op == Opcode::kSetConfig ||
+                              op == Opcode::kSaveConfig || op == Opcode::kCalibrate;
+  if (changes_config && streaming_) return ack(c, AckResult::kRefusedStreaming);
+  switch (op) {
+    case Opcode::kStart:
+      if (busLoad() > proto::kMaxBusLoad) return ack(c, AckResult::kBudgetExceeded);
+      streaming_ = true;
+      return ack(c, AckResult::kOk);
+    case Opcode::kStop:
+      streaming_ = false;
+      return ack(c, AckResult::kOk);
+    case Opcode::kSetRate: {
+      NodeConfig n = cfg_;
+      n.rate_hz = std::uint16_t(c.arg > 65535 ? 65535 : c.arg);
+      if (!n.valid()) return ack(c, AckResult::kBadArgument);
+      if (proto::busLoadWorst(busConfig(n)) > proto::kMaxBusLoad) return ack(c, AckResult::kBudgetExceeded);
+      cfg_ = n;
+      return ack(c, AckResult::kOk);
+    }
+    case Opcode::kSetNodeId: {
+      NodeConfig n = cfg_;
+      n.node_id = std::uint8_t(c.arg);
+      if (c.arg > 255 || !n.valid()) return ack(c, AckResult::kBadArgument);
+      ack(c, AckResult::kOk);  // answered from the old id, then the new one is used
+      cfg_ = n;
+      return;
+    }
+    case Opcode::kSetConfig: {
+      NodeConfig n = cfg_;
+      const float v = bitsToFloat(c.arg);
+      switch (c.arg2) {
+        case NodeConfig::kLocalLinks: n.local_links = std::uint8_t(v); break;
+        case NodeConfig::kFd: n.fd = v != 0.0f; break;
+        case NodeConfig::kFusion: n.fusion = v != 0.0f; break;
+        case NodeConfig::kNodesOnBus: n.nodes_on_bus = std::uint8_t(v); break;
+        case NodeConfig::kNominalBps: n.nominal_bps = std::uint32_t(v); break;
+        case NodeConfig::kDataBps: n.data_bps = std::uint32_t(v); break;
+        default: return ack(c, AckResult::kBadArgument);
+      }
+      if (!std::isfinite(v) || !n.valid()) return ack(c, AckResult::kBadArgument);
+      if (proto::busLoadWorst(busConfig(n)) > proto::kMaxBusLoad) return ack(c, AckResult::kBudgetExceeded);
+      cfg_ = n;
+      if (cfg_.fusion) setupFilter();
+      return ack(c, AckResult::kOk);
+    }
+    case Opcode::kSaveConfig:
+      return ack(c, storage_.save(cfg_) ? AckResult::kOk : AckResult::kBusy);
+    case Opcode::kReboot:
+      reboot_requested_ = true;  // the platform layer resets after the ACK is out
+      return ack(c, AckResult::kOk);
+    case Opcode::kCalibrate:
+      setupFilter();  // a new rest phase: the next still period re-zeroes the sensors
+      return ack(c, AckResult::kOk);
+    case Opcode::kPing:
+      return ack(c, AckResult::kOk);
+    default:
+      return ack(c, AckResult::kUnknownOpcode);
+  }
+}
+
+void Node::poll() {
+  CanFrame f;
+  while (can_.receive(f)) {
+    const proto::FrameAddress a = proto::classify(f.id);
+    if (a.kind == proto::Kind::kCommand && (a.node == 0 || a.node == cfg_.node_id)) {
+      proto::Command c;
+      if (proto::unpackCommand(f, c)) handleCommand(c);
+    } else if (a.kind == proto::Kind::kSync) {
+      proto::Sync s;
+      if (proto::unpackSync(f, s)) {
+        time_offset_us_ = s.master_time_us - clock_.micros();
+        synced_ = true;
+      }
+    } else if (a.kind == proto::Kind::kRaw && cfg_.fusion) {
+      for (int i = 0; i < kChainLinks; ++i)
+        if (cfg_.chain_node[i] == a.node && cfg_.chain_link[i] == a.link && a.node != cfg_.node_id) {
+          proto::RawSample s;
+          if (proto::unpackRawFd(f, s)) feedFusion(i, s);
+        }
+    }
+  }
+}
+
+void Node::feedFusion(int i, const proto::RawSample& s) {
+  for (int a = 0; a < 3; ++a) {
+    pending_.gyro_rad_s[i](a) = s.gyro_rad_s[a];
+    pending_.accel_m_s2[i](a) = s.accel_m_s2[a];
+    pending_.mag_a_uT[i](a) = s.mag_a_uT[a];
+    pending_.mag_b_uT[i](a) = s.mag_b_uT[a];
+  }
+  std::uint8_t fl = 0;
+  if (!(s.flags & proto::kRawGyroSaturated)) fl |= est::kSampleGyro;
+  if (!(s.flags & proto::kRawAccelSaturated)) fl |= est::kSampleAccel;
+  if (!(s.flags & (proto::kRawMagAStale | proto::kRawFaultMagA))) fl |= est::kSampleMagA;
+  if (!(s.flags & (proto::kRawMagBStale | proto::kRawFaultMagB))) fl |= est::kSampleMagB;
+  pending_.flags[i] = fl;
+  have_[i] = true;
+  bool all = true;
+  for (bool h : have_) all = all && h;
+  if (!all) return;
+  const std::uint32_t t = s.sample_time_us;
+  const float dt = last_fused_us_ ? float(std::uint32_t(t - last_fused_us_)) * 1e-6f : 1.0f / float(cfg_.rate_hz);
+  last_fused_us_ = t;
+  ekf_.step(pending_, dt);
+  for (bool& h : have_) h = false;
+  proto::StateSample st;
+  st.seq = state_seq_++;
+  st.time_us = t;
+  st.status = std::uint16_t(ekf_.status() & 0xffffu);
+  st.n_joints = kChainLinks;
+  for (int j = 0; j < kChainLinks; ++j) {
+    st.angle_rad[j] = ekf_.x()(j);
+    st.rate_rad_s[j] = ekf_.x()(kChainLinks + j);
+    st.angle_std_rad[j] = std::sqrt(ekf_.P()(j, j));
+    st.rate_std_rad_s[j] = std::sqrt(ekf_.P()(kChainLinks + j, kChainLinks + j));
+  }
+  CanFrame frames[proto::kMaxJoints + 1];
+  const int n = cfg_.fd ? proto::packStateFd(st, cfg_.node_id, frames) : proto::packStateClassic(st, cfg_.node_id, frames);
+  for (int k = 0; k < n; ++k) send(frames[k]);
+}
+
+void Node::tick() {
+  if (!streaming_) return;
+  const std::uint32_t t = clock_.micros() + time_offset_us_;
+  for (int l = 0; l < cfg_.local_links; ++l) {
+    SensorReading r;
+    sensors_.read(l, r);
+    ++status_.samples_taken;
+    proto::RawSample s;
+    s.seq = seq_[l]++;
+    s.sample_time_us = t;
+    s.flags = r.flags | (synced_ ? 0 : proto::kRawTimeUnsynced);
+    for (int a = 0; a < 3; ++a) {
+      s.accel_m_s2[a] = r.accel_m_s2[a];
+      s.gyro_rad_s[a] = r.gyro_rad_s[a];
+      s.mag_bno_uT[a] = r.mag_bno_uT[a];
+      s.mag_a_uT[a] = r.mag_a_uT[a];
+      s.mag_b_uT[a] = r.mag_b_uT[a];
+    }
+    CanFrame frames[7];
+    const int n = cfg_.fd ? (proto::packRawFd(s, cfg_.node_id, std::uint8_t(l), frames[0]) ? 1 : 0)
+                          : proto::packRawClassic(s, cfg_.node_id, std::uint8_t(l), frames);
+    bool all_sent = n > 0;
+    for (int k = 0; k < n; ++k) all_sent = send(frames[k]) && all_sent;
+    if (!all_sent) status_.samples_dropped = sat<std::uint16_t>(std::uint64_t(status_.samples_dropped) + 1);
+    if (cfg_.fusion)
+      for (int i = 0; i < kChainLinks; ++i)
+        if (cfg_.chain_node[i] == cfg_.node_id && cfg_.chain_link[i] == l) feedFusion(i, s);
+  }
+}
+
+void Node::heartbeat() {
+  status_.node_id = cfg_.node_id;
+  status_.fw_major = kFwMajor;
+  status_.fw_minor = kFwMinor;
+  status_.fw_patch = kFwPatch;
+  status_.mode = std::uint8_t(streaming_ ? proto::NodeMode::kStreaming : proto::NodeMode::kIdle);
+  status_.config_hash = cfg_.hash();
+  status_.link_mask = std::uint8_t((1u << cfg_.local_links) - 1u);
+  status_.n_joints = cfg_.fusion ? kChainLinks : 0;
+  status_.role = std::uint8_t((cfg_.fusion ? 1 : 0) | (cfg_.fd ? 4 : 0));
+  status_.uptime_ms = (clock_.micros() - boot_us_) / 1000u;
+  status_.sample_rate_hz = cfg_.rate_hz;
+  status_.i2c_errors = sensors_.i2cErrors();
+  status_.bus_errors = sat<std::uint8_t>(can_.busErrors());
+  CanFrame pages[proto::kStatusPages];
+  const int n = proto::packStatus(status_, pages);
+  for (int k = 0; k < n; ++k) send(pages[k]);
+}
+
+}  // namespace linkfuse::app

@@ -1,0 +1,129 @@
+// The sensor-mount application without the hardware: configuration, command handling, the
+// sample tick (RAW frames), STATUS heartbeats and, on the fusion node, the estimator and STATE.
+// Hardware sits behind four narrow interfaces (SensorPort, CanPort, Clock, Storage); only the
+// platform layer that implements them includes Arduino.h. No heap, no exceptions.
+#pragma once
+
+#include <cstdint>
+
+#include <linkfuse_estimator.hpp>
+#include <linkfuse/protocol/protocol.hpp>
+
+namespace linkfuse::app {
+
+using proto::CanFrame;
+
+constexpr int kMaxLocalLinks = 2;  // links one mount carries
+constexpr int kChainLinks = 2;     // the fusion node's chain (the thesis rig); compile-time size
+constexpr std::uint8_t kFwMajor = 0, kFwMinor = 1, kFwPatch = 0;
+
+// Identity and rig configuration, kept in EEPROM/flash and reported as a hash in STATUS.
+struct NodeConfig {
+  std::uint8_t node_id = 1;
+  std::uint8_t local_links = 1;      // links this mount samples (0..kMaxLocalLinks)
+  std::uint16_t rate_hz = 1000;      // RAW sample rate per link
+  bool fd = true;                    // CAN FD (else classic fragments)
+  bool fusion = false;               // runs the estimator and streams STATE
+  std::uint32_t nominal_bps = 1000000;
+  std::uint32_t data_bps = 5000000;
+  std::uint8_t nodes_on_bus = 2;     // for the bus budget
+  // Fusion node: chain link i is (chain_node[i], chain_link[i]) on the bus.
+  std::uint8_t chain_node[kChainLinks] = {1, 2};
+  std::uint8_t chain_link[kChainLinks] = {0, 0};
+  // Configuration keys for SET_CONFIG (arg2), value as float32 bits in arg.
+  enum Key : std::uint16_t { kLocalLinks = 1, kFd = 2, kFusion = 3, kNodesOnBus = 4, kNominalBps = 5, kDataBps = 6 };
+
+  std::uint32_t hash() const;  // FNV-1a over the fields, in a fixed order
+  bool valid() const;
+};
+
+struct SensorReading {
+  float accel_m_s2[3] = {};
+  float gyro_rad_s[3] = {};
+  float mag_bno_uT[3] = {};
+  float mag_a_uT[3] = {};
+  float mag_b_uT[3] = {};
+  std::uint16_t flags = 0;  // proto::RawFlags: stale, saturated, fault bits
+};
+
+class SensorPort {
+ public:
+  // Reads one link's sensors; a missing or failing chip sets its fault flag and the rest is read.
+  virtual void read(int local_link, SensorReading& out) = 0;
+  virtual std::uint32_t i2cErrors() const = 0;
+  virtual ~SensorPort() = default;
+};
+
+class CanPort {
+ public:
+  virtual bool send(const CanFrame& f) = 0;      // false: TX queue full (counted as overrun)
+  virtual bool receive(CanFrame& f) = 0;         // false: nothing pending
+  virtual std::uint32_t busErrors() const = 0;
+  virtual ~CanPort() = default;
+};
+
+class Clock {
+ public:
+  virtual std::uint32_t micros() = 0;
+  virtual ~Clock() = default;
+};
+
+class Storage {
+ public:
+  virtual bool load(NodeConfig& c) = 0;
+  virtual bool save(const NodeConfig& c) = 0;
+  virtual ~Storage() = default;
+};
+
+class Node {
+ public:
+  Node(SensorPort& sensors, CanPort& can, Clock& clock, Storage& storage)
+      : sensors_(sensors), can_(can), clock_(clock), storage_(storage) {}
+
+  // Loads the stored configuration (or the compiled-in defaults) and sets up the filter.
+  void begin(std::uint8_t reset_cause = 0);
+  // Handles every received frame: COMMANDs, SYNC, and (fusion node) the other mounts' RAW.
+  void poll();
+  // One sample tick: read every local link, send RAW; the fusion node steps the filter once all
+  // chain links have a sample for this tick and sends STATE.
+  void tick();
+  // STATUS, all pages (call at 1-10 Hz).
+  void heartbeat();
+
+  const NodeConfig& config() const { return cfg_; }
+  bool streaming() const { return streaming_; }
+  const proto::Status& status() const { return status_; }
+  bool rebootRequested() const { return reboot_requested_; }
+  const est::PlanarEkf<kChainLinks, float>& filter() const { return ekf_; }
+  // Bus load of the configuration (worst case) and whether it is within the limit.
+  double busLoad() const;
+
+ private:
+  void handleCommand(const proto::Command& c);
+  void ack(const proto::Command& c, proto::AckResult r);
+  bool send(const CanFrame& f);
+  void feedFusion(int chain_index, const proto::RawSample& s);
+  void setupFilter();
+  proto::BusConfig busConfig(const NodeConfig& c) const;
+
+  SensorPort& sensors_;
+  CanPort& can_;
+  Clock& clock_;
+  Storage& storage_;
+  NodeConfig cfg_{};
+  proto::Status status_{};
+  bool streaming_ = false;
+  bool reboot_requested_ = false;
+  std::uint16_t seq_[kMaxLocalLinks] = {};
+  std::uint32_t time_offset_us_ = 0;  // master time - local time, from SYNC
+  bool synced_ = false;
+  std::uint32_t boot_us_ = 0;
+  // Fusion: the newest sample of each chain link, and whether it is new since the last step.
+  est::PlanarEkf<kChainLinks, float> ekf_{};
+  est::Sample<kChainLinks, float> pending_{};
+  bool have_[kChainLinks] = {};
+  std::uint32_t last_fused_us_ = 0;
+  std::uint16_t state_seq_ = 0;
+};
+
+}  // namespace linkfuse::app

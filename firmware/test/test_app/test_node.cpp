@@ -1,0 +1,251 @@
+// The mount application against mock hardware.
+// Conventions: node ids 1..31, CAN FD unless said, 1 kHz ticks driven by the test; mock sensors
+// read a spinning-free rest pose. What this proves: START/STOP and the refusal of configuration
+// changes while streaming (ACK REFUSED_STREAMING), the bus-budget refusal, a new node id taking
+// effect, STATUS carrying firmware, mode, counters and a configuration hash that changes with the
+// configuration; RAW frames per tick (FD one, classic fragments without stale magnetometers),
+// dropped samples counted when the TX queue is full; the fusion node streams STATE once every
+// chain link has a sample, from its own and a received RAW.
+#include <doctest/doctest.h>
+
+#include <cstring>
+#include <deque>
+#include <vector>
+
+#include <linkfuse/app/node.hpp>
+
+using namespace linkfuse;
+using namespace linkfuse::app;
+
+namespace {
+
+struct MockSensors : SensorPort {
+  std::uint16_t flags = proto::kRawMagBnoStale;
+  std::uint32_t errors = 0;
+  void read(int, SensorReading& r) override {
+    r = SensorReading{};
+    r.accel_m_s2[2] = 9.81f;
+    r.mag_a_uT[0] = 20.0f;
+    r.mag_b_uT[0] = -20.0f;
+    r.flags = flags;
+  }
+  std::uint32_t i2cErrors() const override { return errors; }
+};
+
+struct MockCan : CanPort {
+  std::deque<CanFrame> rx;
+  std::vector<CanFrame> tx;
+  std::size_t tx_capacity = 1u << 20;
+  bool send(const CanFrame& f) override {
+    if (tx.size() >= tx_capacity) return false;
+    tx.push_back(f);
+    return true;
+  }
+  bool receive(CanFrame& f) override {
+    if (rx.empty()) return false;
+    f = rx.front();
+    rx.pop_front();
+    return true;
+  }
+  std::uint32_t busErrors() const override { return 0; }
+  int count(proto::Kind k) const {
+    int n = 0;
+    for (const auto& f : tx) n += proto::classify(f.id).kind == k;
+    return n;
+  }
+};
+
+struct MockClock : Clock {
+  std::uint32_t t = 5000;
+  std::uint32_t micros() override { return t; }
+};
+
+struct MockStorage : Storage {
+  bool has = false;
+  NodeConfig saved;
+  bool load(NodeConfig& c) override {
+    if (has) c = saved;
+    return has;
+  }
+  bool save(const NodeConfig& c) override {
+    saved = c;
+    has = true;
+    return true;
+  }
+};
+
+struct Rig {
+  MockSensors sensors;
+  MockCan can;
+  MockClock clock;
+  MockStorage storage;
+  Node node{sensors, can, clock, storage};
+};
+
+proto::Ack lastAck(const MockCan& can) {
+  proto::Ack a;
+  for (auto it = can.tx.rbegin(); it != can.tx.rend(); ++it)
+    if (proto::unpackAck(*it, a)) return a;
+  return proto::Ack{0, 0, 255, 0};
+}
+
+void command(Rig& r, proto::Opcode op, std::uint32_t arg = 0, std::uint16_t arg2 = 0, std::uint8_t node = 0) {
+  CanFrame f;
+  proto::packCommand(proto::Command{std::uint8_t(op), 7, arg, arg2}, node, f);
+  r.can.rx.push_back(f);
+  r.node.poll();
+}
+
+std::uint32_t floatBits(float v) {
+  std::uint32_t u;
+  std::memcpy(&u, &v, 4);
+  return u;
+}
+
+}  // namespace
+
+TEST_CASE("start, stop, and configuration changes refused while streaming") {
+  Rig r;
+  r.node.begin();
+  r.node.tick();
+  CHECK(r.can.tx.empty());  // idle: no RAW
+  command(r, proto::Opcode::kStart);
+  CHECK(r.node.streaming());
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
+  command(r, proto::Opcode::kSetRate, 500);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kRefusedStreaming));
+  CHECK(r.node.config().rate_hz == 1000);
+  command(r, proto::Opcode::kStop);
+  command(r, proto::Opcode::kSetRate, 500);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
+  CHECK(r.node.config().rate_hz == 500);
+  command(r, proto::Opcode::kPing, 0, 0, 9);  // another node's command: ignored
+  CHECK(lastAck(r.can).opcode == std::uint8_t(proto::Opcode::kSetRate));
+  command(r, proto::Opcode(42));
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kUnknownOpcode));
+}
+
+TEST_CASE("the bus budget refuses a rate the bus cannot carry, with the reason in the ACK") {
+  Rig r;
+  r.node.begin();
+  command(r, proto::Opcode::kSetConfig, floatBits(0.0f), NodeConfig::kFd);  // classic CAN
+  REQUIRE(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBudgetExceeded));  // 2 x 1 kHz classic: too much
+  command(r, proto::Opcode::kSetRate, 300);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
+  command(r, proto::Opcode::kSetConfig, floatBits(0.0f), NodeConfig::kFd);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
+  CHECK_FALSE(r.node.config().fd);
+  command(r, proto::Opcode::kSetRate, 5000);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBudgetExceeded));
+  CHECK(r.node.busLoad() <= proto::kMaxBusLoad);
+}
+
+TEST_CASE("STATUS carries identity, mode, counters and a configuration hash that tracks the configuration") {
+  Rig r;
+  r.node.begin(1);
+  r.sensors.errors = 3;
+  command(r, proto::Opcode::kStart);
+  for (int k = 0; k < 10; ++k) {
+    r.clock.t += 1000;
+    r.node.tick();
+  }
+  r.can.tx.clear();
+  r.node.heartbeat();
+  REQUIRE(r.can.count(proto::Kind::kStatus) == proto::kStatusPages);
+  proto::Status s;
+  for (const auto& f : r.can.tx) proto::unpackStatusPage(f, s);
+  CHECK(s.node_id == 1);
+  CHECK(s.fw_minor == kFwMinor);
+  CHECK(s.mode == std::uint8_t(proto::NodeMode::kStreaming));
+  CHECK(s.samples_taken == 10);
+  CHECK(s.i2c_errors == 3);
+  CHECK(s.reset_cause == 1);
+  CHECK(s.uptime_ms == 10);
+  const std::uint32_t h = s.config_hash;
+  CHECK(h == r.node.config().hash());
+  command(r, proto::Opcode::kStop);
+  command(r, proto::Opcode::kSetRate, 800);
+  CHECK(r.node.config().hash() != h);
+}
+
+TEST_CASE("a new node id takes effect after its ACK and is kept by SAVE_CONFIG") {
+  Rig r;
+  r.node.begin();
+  command(r, proto::Opcode::kSetNodeId, 5);
+  CHECK(r.can.tx.back().id == proto::makeId(proto::Kind::kAck, 1));  // answered from the old id
+  CHECK(r.node.config().node_id == 5);
+  command(r, proto::Opcode::kSetNodeId, 40);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));
+  command(r, proto::Opcode::kSaveConfig);
+  Rig r2;
+  r2.storage = r.storage;
+  r2.node.begin();
+  CHECK(r2.node.config().node_id == 5);
+}
+
+TEST_CASE("RAW per tick: one FD frame, or classic fragments without stale magnetometers; a full TX queue counts drops") {
+  Rig r;
+  r.node.begin();
+  command(r, proto::Opcode::kStart);
+  r.can.tx.clear();
+  r.node.tick();
+  REQUIRE(r.can.tx.size() == 1);
+  proto::RawSample s;
+  REQUIRE(proto::unpackRawFd(r.can.tx[0], s));
+  CHECK((s.flags & proto::kRawTimeUnsynced));  // no SYNC seen yet
+  CHECK(s.accel_m_s2[2] == doctest::Approx(9.81).epsilon(1e-3));
+  // SYNC aligns the time base.
+  CanFrame sync;
+  proto::packSync(proto::Sync{1, 123456789u}, sync);
+  r.can.rx.push_back(sync);
+  r.node.poll();
+  r.can.tx.clear();
+  r.node.tick();
+  REQUIRE(proto::unpackRawFd(r.can.tx[0], s));
+  CHECK(s.sample_time_us == 123456789u);
+  CHECK_FALSE((s.flags & proto::kRawTimeUnsynced));
+  CHECK(s.seq == 1);
+  // Classic at a rate the bus carries.
+  command(r, proto::Opcode::kStop);
+  command(r, proto::Opcode::kSetRate, 300);
+  command(r, proto::Opcode::kSetConfig, floatBits(0.0f), NodeConfig::kFd);
+  command(r, proto::Opcode::kStart);
+  r.can.tx.clear();
+  r.node.tick();
+  CHECK(r.can.count(proto::Kind::kRawFrag) == 5);  // header, accel, gyro, mag A, mag B (BNO mag stale)
+  r.can.tx_capacity = r.can.tx.size();            // the TX queue is full
+  r.node.tick();
+  CHECK(r.node.status().samples_dropped == 1);
+  CHECK(r.node.status().can_tx_overruns >= 1);
+}
+
+TEST_CASE("the fusion node streams STATE from its own and a received RAW sample") {
+  Rig fusion;
+  fusion.node.begin();
+  command(fusion, proto::Opcode::kSetConfig, floatBits(1.0f), NodeConfig::kFusion);
+  REQUIRE(fusion.node.config().fusion);
+  Rig other;
+  other.node.begin();
+  command(other, proto::Opcode::kSetNodeId, 2);
+  command(other, proto::Opcode::kStart);
+  command(fusion, proto::Opcode::kStart);
+  int states = 0;
+  for (int k = 0; k < 300; ++k) {
+    fusion.clock.t += 1000;
+    other.clock.t += 1000;
+    other.can.tx.clear();
+    other.node.tick();
+    fusion.can.tx.clear();
+    fusion.node.tick();  // its own link: waits for link 2
+    CHECK(fusion.can.count(proto::Kind::kState) == 0);
+    for (const auto& f : other.can.tx) fusion.can.rx.push_back(f);
+    fusion.node.poll();
+    states += fusion.can.count(proto::Kind::kState);
+  }
+  CHECK(states == 300);
+  proto::StateSample st;
+  REQUIRE(proto::unpackStateFd(fusion.can.tx.back(), st));
+  CHECK(st.n_joints == 2);
+  CHECK(st.angle_rad[0] == doctest::Approx(-M_PI / 2).epsilon(1e-3));  // at rest on its stop
+  CHECK(fusion.node.filter().restEstimate().samples > 0);
+}
