@@ -240,7 +240,7 @@ def compare_nodes(found: dict[int, dict], expected: dict) -> list[str]:
 def send_command(bus: can.BusABC, decoder: BatchDecoder, opcode: str, node: int = 0, token: int = 1, arg: int = 0) -> None:
     p = decoder.protocol
     m = p.by_name["COMMAND"]
-    code = {v: k for k, v in m.get_signal_by_name("opcode").choices.items()}[opcode]
+    code = {str(v): k for k, v in m.get_signal_by_name("opcode").choices.items()}[opcode]
     fid, data, _ = p.encode("COMMAND", dict(opcode=code, token=token, arg=arg, arg2=0), node)
     bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_fd=False))
 
