@@ -129,3 +129,22 @@ class RigSender(threading.Thread):
                 self.sent += 1
         except Exception as exc:  # noqa: BLE001 - reported to the test
             self.error = exc
+
+
+def write_sensor_stream(run: SledRun, path, ticks: int | None = None) -> int:
+    """Per-tick sensor readings for the virtual mount (firmware/virtual): one line per tick,
+    'time_us' then per link accel xyz, gyro xyz, mag_bno xyz, mag_a xyz, mag_b xyz (sensor axes,
+    physical units) and the RAW flags. Returns the number of ticks written."""
+    r = run.raw
+    T = len(r.sample_time_us) if ticks is None else min(ticks, len(r.sample_time_us))
+    n = r.accel.shape[1]
+    with open(path, "w") as f:
+        f.write(f"# linkfuse sensor stream: {T} ticks, {n} links\n")
+        for k in range(T):
+            cells = [str(int(r.sample_time_us[k]))]
+            for i in range(n):
+                for arr in (r.accel, r.gyro, r.mag_bno, r.mag_a, r.mag_b):
+                    cells += [f"{v:.6g}" for v in arr[k, i]]
+                cells.append(str(int(r.flags[k, i])))
+            f.write(" ".join(cells) + "\n")
+    return T

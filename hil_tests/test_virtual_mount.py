@@ -1,0 +1,85 @@
+"""SIL: the mount application itself (firmware/lib/linkfuse_app, built natively as the virtual
+mount) streaming a simulated sled run through an slcan pseudo-terminal into the host capture.
+
+Conventions: two mounts in one process (node 1 = link 1 and fusion node, node 2 = link 2), CAN
+FD, the simulator's per-sensor readings as the sensors. What this proves: `pio run -e
+virtual_mount` builds; discovery finds both nodes from STATUS with the firmware version; every
+sample arrives (sequence continuity, nothing lost or duplicated); the fused STATE follows the
+simulated truth within a stated RMSE; a configuration command during streaming is refused.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from linkfuse.capture.candump import read_log
+from linkfuse.capture.live import capture, send_command
+from linkfuse.capture.session import load_table
+from linkfuse.protocol import BatchDecoder
+from linkfuse.sim.scenario import sled_run
+from linkfuse.sim.stream import write_sensor_stream
+
+ROOT = Path(__file__).resolve().parents[1]
+PROGRAM = ROOT / ".pio" / "build" / "virtual_mount" / "program"
+
+
+@pytest.fixture(scope="module")
+def program():
+    pio = os.environ.get("PIO") or shutil.which("pio")
+    if pio:
+        r = subprocess.run([pio, "run", "-e", "virtual_mount"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    if not PROGRAM.exists():
+        pytest.skip("no PlatformIO to build the virtual mount (pio run -e virtual_mount)")
+    return PROGRAM
+
+
+def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
+    run = sled_run(1.43, "uniform", seed=1)
+    ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=1800)
+    proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        pty = proc.stdout.readline().strip()
+        assert pty.startswith("/dev/"), proc.stderr.read()
+        bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
+        decoder = BatchDecoder()
+        threading.Timer(2.5, lambda: send_command(bus, decoder, "SET_RATE", token=9, arg=500)).start()
+        try:
+            summary = capture(bus, tmp_path / "s", quiet=True, discover_s=1.0, start=True, duration=15)
+        finally:
+            bus.shutdown()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert summary["stop_reason"] == "duration reached"
+    assert set(summary["nodes"]) == {"1", "2"}
+    assert summary["nodes"]["1"]["firmware"] == "0.1.0"
+    assert summary["raw_samples"] == 2 * ticks
+    for key in ("1/0", "2/0"):
+        st = summary["loss"][key]
+        assert (st["samples"], st["lost"], st["duplicates"]) == (ticks, 0, 0)
+    assert summary["state_samples"] == ticks
+    # STATE vs the simulated truth (the fusion node's filter: DMF + coupled pair + rest zeroing with
+    # the compiled-in thesis-rig parameters, i.e. without the mounts' 40 g, untuned): <= 3 deg RMSE
+    st = load_table(tmp_path / "s", "state")
+    order = np.argsort(st["time_us"])
+    q = np.stack([st["angle_0"][order], st["angle_1"][order]], axis=1)
+    t_true = run.raw.sample_time_us[:ticks]
+    assert np.array_equal(st["time_us"][order], t_true)
+    rmse = np.degrees(np.sqrt(np.mean((q - run.raw.truth_q[:ticks]) ** 2, axis=0)))
+    assert np.all(rmse < 3.0), rmse
+    # The SET_RATE sent while streaming was refused.
+    frames = read_log(tmp_path / "s" / "raw.log")
+    acks = decoder.decode(frames, "ACK")
+    sel = acks["token"] == 9
+    assert sel.sum() == 2 and np.all(acks["result"][sel] == 1)  # REFUSED_STREAMING from both mounts
