@@ -83,3 +83,34 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
     acks = decoder.decode(frames, "ACK")
     sel = acks["token"] == 9
     assert sel.sum() == 2 and np.all(acks["result"][sel] == 1)  # REFUSED_STREAMING from both mounts
+
+
+def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path):
+    """Frames dropped on the transport, node 2's sensors stop answering at tick 800, and node 2 is
+    killed at tick 1200: losses are counted, the fault flags and the silent node are reported,
+    node 1 keeps streaming to the end."""
+    run = sled_run(1.43, "uniform", seed=2)
+    ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=1600)
+    proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60",
+                             "--drop-every", "97", "--sensor-dead", "2:800", "--kill-node", "2:1200"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        pty = proc.stdout.readline().strip()
+        bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
+        try:
+            summary = capture(bus, tmp_path / "f", quiet=True, discover_s=1.0, start=True, duration=14)
+        finally:
+            bus.shutdown()
+    finally:
+        proc.kill()
+        proc.wait()
+    loss = summary["loss"]
+    lost = loss["1/0"]["lost"] + loss["2/0"]["lost"]
+    assert lost > 0  # every 97th frame on the transport: RAW among them
+    assert loss["1/0"]["samples"] + loss["1/0"]["lost"] >= ticks - 2  # node 1 to the end
+    assert loss["2/0"]["samples"] + loss["2/0"]["lost"] <= 1200 + 1   # node 2 stopped at 1200
+    assert "2" in summary["silent_nodes_s"] and "1" not in summary["silent_nodes_s"]
+    n_fault = summary["sensor_fault_samples"].get("2/0", 0)
+    assert 300 <= n_fault <= 400  # ticks 800..1199, minus the dropped ones
+    ev = load_table(tmp_path / "f", "events")
+    assert {"node_silent", "sensor_fault", "lost"} <= set(ev["kind"])

@@ -38,8 +38,19 @@ struct Tick {
 struct StreamSensors : SensorPort {
   const Tick* tick = nullptr;
   int link_index = 0;  // the chain link this mount carries
-  void read(int, SensorReading& out) override { out = tick->link[link_index]; }
-  std::uint32_t i2cErrors() const override { return 0; }
+  bool dead = false;   // fault injection: the sensors stop answering
+  std::uint32_t errors = 0;
+  void read(int, SensorReading& out) override {
+    if (!dead) {
+      out = tick->link[link_index];
+      return;
+    }
+    out = SensorReading{};  // nothing read: every chip flagged, counted as bus errors
+    out.flags = linkfuse::proto::kRawFaultBno | linkfuse::proto::kRawFaultMagA | linkfuse::proto::kRawFaultMagB |
+                linkfuse::proto::kRawMagBnoStale | linkfuse::proto::kRawMagAStale | linkfuse::proto::kRawMagBStale;
+    errors += 3;
+  }
+  std::uint32_t i2cErrors() const override { return errors; }
 };
 
 struct VirtualClock : Clock {
@@ -158,9 +169,16 @@ std::vector<Tick> loadStream(const char* path, int& links) {
 int main(int argc, char** argv) {
   const char* stream = nullptr;
   double idle_exit_s = 5.0;
+  // Fault injection for the SIL tests.
+  int drop_every = 0;                      // drop every k-th frame on the transport
+  int stop_node = 0, stop_tick = -1;       // node NODE goes silent (killed) at tick TICK
+  int dead_node = 0, dead_tick = -1;       // node NODE's sensors stop answering at tick TICK
   for (int i = 1; i + 1 < argc; ++i) {
     if (!std::strcmp(argv[i], "--sensors")) stream = argv[++i];
     else if (!std::strcmp(argv[i], "--idle-exit")) idle_exit_s = std::atof(argv[++i]);
+    else if (!std::strcmp(argv[i], "--drop-every")) drop_every = std::atoi(argv[++i]);
+    else if (!std::strcmp(argv[i], "--kill-node")) std::sscanf(argv[++i], "%d:%d", &stop_node, &stop_tick);
+    else if (!std::strcmp(argv[i], "--sensor-dead")) std::sscanf(argv[++i], "%d:%d", &dead_node, &dead_tick);
   }
   if (!stream) {
     std::fprintf(stderr, "usage: %s --sensors STREAM.txt [--idle-exit SECONDS]\n", argv[0]);
@@ -209,12 +227,15 @@ int main(int argc, char** argv) {
     }
     return true;
   };
+  long transported = 0;
   auto deliver = [&]() {  // mount frames: to the other mounts and out through the adapter
     while (!bus.pending.empty()) {
       const CanFrame f = bus.pending.front();
       bus.pending.pop_front();
       for (int i = 0; i < links; ++i) cans[i].rx.push_back(f);
-      if (open && !writeAll(toSlcan(f))) std::exit(0);  // the host closed the port
+      if (!open) continue;
+      if (drop_every > 0 && ++transported % drop_every == 0) continue;  // lost on the transport
+      if (!writeAll(toSlcan(f))) std::exit(0);  // the host closed the port
     }
     for (Node* n : nodes) n->poll();
   };
@@ -254,15 +275,19 @@ int main(int argc, char** argv) {
       const Tick& t = ticks[next++];
       clock.now = t.t_us;
       for (int i = 0; i < links; ++i) sensors[i].tick = &t;
+      if (dead_node >= 1 && dead_node <= links && int(next) == dead_tick + 1) sensors[dead_node - 1].dead = true;
+      auto alive = [&](int i) { return !(stop_node == i + 1 && int(next) > stop_tick); };
       if (next == 1 || t.t_us - last_status_us >= 500000u) {
         last_status_us = t.t_us;
-        for (Node* n : nodes) n->heartbeat();
+        for (int i = 0; i < links; ++i)
+          if (alive(i)) nodes[std::size_t(i)]->heartbeat();
       }
       CanFrame sync;
       linkfuse::proto::packSync(linkfuse::proto::Sync{std::uint32_t(next), t.t_us}, sync);
       bus.pending.push_back(sync);
       deliver();
-      for (Node* n : nodes) n->tick();
+      for (int i = 0; i < links; ++i)
+        if (alive(i)) nodes[std::size_t(i)]->tick();
       deliver();
       idle_polls = 0;
     } else if (open && !any_streaming && next == 0) {

@@ -121,6 +121,28 @@ def build_tables(session_dir: str | Path, decoder: BatchDecoder | None = None, p
     if unknown:
         events["t"].append(float("nan")); events["kind"].append("unknown_id"); events["node"].append(-1)
         events["link"].append(-1); events["count"].append(unknown)
+    # A node that stopped streaming before the end (killed, unplugged, reset for good), and
+    # samples whose sensors reported a fault.
+    # Silence is judged on the stream's own clock (sample times): a node whose last sample is
+    # more than 0.2 s older than the newest sample of any node stopped early.
+    silent, faults = {}, {}
+    if len(raw.samples["seq"]) and len(frames):
+        ts = raw.samples["sample_time_us"].astype(np.float64) * 1e-6
+        t_end = float(ts.max())
+        for node in np.unique(raw.samples["node"]).astype(int):
+            sel = raw.samples["node"] == node
+            last = float(ts[sel].max())
+            if t_end - last > 0.2:
+                silent[str(node)] = round(t_end - last, 3)
+                events["t"].append(float(np.nanmax(raw.samples["t_rx"][sel]))); events["kind"].append("node_silent")
+                events["node"].append(node); events["link"].append(-1); events["count"].append(1)
+            for link in np.unique(raw.samples["link"][sel]).astype(int):
+                s2 = sel & (raw.samples["link"] == link)
+                bad = (raw.samples["fault_bno"][s2] + raw.samples["fault_mag_a"][s2] + raw.samples["fault_mag_b"][s2]) > 0
+                if bad.any():
+                    faults[f"{node}/{link}"] = int(bad.sum())
+                    events["t"].append(float(raw.samples["t_rx"][s2][bad][0])); events["kind"].append("sensor_fault")
+                    events["node"].append(node); events["link"].append(link); events["count"].append(int(bad.sum()))
     pq.write_table(_table(raw.samples), d / "raw_samples.parquet", compression="none")
     pq.write_table(_table(state), d / "state.parquet", compression="lz4")
     pq.write_table(_table(status), d / "status.parquet")
@@ -128,6 +150,7 @@ def build_tables(session_dir: str | Path, decoder: BatchDecoder | None = None, p
     summary = dict(frames=len(frames), unknown_id_frames=unknown, error_frames=errors,
                    raw_samples=int(len(raw.samples["seq"])), state_samples=int(len(state["seq"])),
                    node_resets={str(k): len(v) for k, v in resets.items()}, loss=loss,
+                   silent_nodes_s=silent, sensor_fault_samples=faults,
                    nodes={str(k): v for k, v in nodes_from_status(status).items()},
                    build_seconds=round(time.perf_counter() - t0, 3))
     manifest_path = d / MANIFEST
