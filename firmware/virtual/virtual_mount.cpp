@@ -53,25 +53,6 @@ struct StreamSensors : SensorPort {
   std::uint32_t i2cErrors() const override { return errors; }
 };
 
-struct VirtualClock : Clock {
-  std::uint32_t now = 0;
-  std::uint32_t micros() override { return now; }
-};
-
-struct MemoryStorage : Storage {
-  bool has = false;
-  NodeConfig c;
-  bool load(NodeConfig& out) override {
-    if (has) out = c;
-    return has;
-  }
-  bool save(const NodeConfig& in) override {
-    c = in;
-    has = true;
-    return true;
-  }
-};
-
 // Frames between the mounts, the host side of the adapter, and the pty.
 struct Bus {
   std::deque<CanFrame> pending;  // sent by a mount, to be delivered to the others and the host
@@ -195,7 +176,7 @@ int main(int argc, char** argv) {
   std::fflush(stdout);
 
   Bus bus;
-  VirtualClock clock;
+  ManualClock clock;
   StreamSensors sensors[kMaxLinks];
   MountCan cans[kMaxLinks];
   MemoryStorage storage[kMaxLinks];
@@ -203,9 +184,9 @@ int main(int argc, char** argv) {
   for (int i = 0; i < links; ++i) {
     sensors[i].link_index = i;
     cans[i].bus = &bus;
-    storage[i].c.node_id = std::uint8_t(i + 1);
-    storage[i].c.fusion = i == 0;
-    storage[i].c.nodes_on_bus = std::uint8_t(links);
+    storage[i].saved.node_id = std::uint8_t(i + 1);
+    storage[i].saved.fusion = i == 0;
+    storage[i].saved.nodes_on_bus = std::uint8_t(links);
     storage[i].has = true;
     nodes.push_back(new Node(sensors[i], cans[i], clock, storage[i]));  // once, at start-up
     nodes.back()->begin();
@@ -273,7 +254,7 @@ int main(int argc, char** argv) {
     }();
     if (open && any_streaming && next < ticks.size()) {
       const Tick& t = ticks[next++];
-      clock.now = t.t_us;
+      clock.now_us = t.t_us;
       for (int i = 0; i < links; ++i) sensors[i].tick = &t;
       if (dead_node >= 1 && dead_node <= links && int(next) == dead_tick + 1) sensors[dead_node - 1].dead = true;
       auto alive = [&](int i) { return !(stop_node == i + 1 && int(next) > stop_tick); };

@@ -55,30 +55,12 @@ struct MockCan : CanPort {
   }
 };
 
-struct MockClock : Clock {
-  std::uint32_t t = 5000;
-  std::uint32_t micros() override { return t; }
-};
-
-struct MockStorage : Storage {
-  bool has = false;
-  NodeConfig saved;
-  bool load(NodeConfig& c) override {
-    if (has) c = saved;
-    return has;
-  }
-  bool save(const NodeConfig& c) override {
-    saved = c;
-    has = true;
-    return true;
-  }
-};
-
 struct Rig {
+  Rig() { clock.now_us = 5000; }
   MockSensors sensors;
   MockCan can;
-  MockClock clock;
-  MockStorage storage;
+  ManualClock clock;
+  MemoryStorage storage;
   Node node{sensors, can, clock, storage};
 };
 
@@ -146,7 +128,7 @@ TEST_CASE("STATUS carries identity, mode, counters and a configuration hash that
   r.sensors.errors = 3;
   command(r, proto::Opcode::kStart);
   for (int k = 0; k < 10; ++k) {
-    r.clock.t += 1000;
+    r.clock.now_us += 1000;
     r.node.tick();
   }
   r.can.tx.clear();
@@ -231,8 +213,8 @@ TEST_CASE("the fusion node streams STATE from its own and a received RAW sample"
   command(fusion, proto::Opcode::kStart);
   int states = 0;
   for (int k = 0; k < 300; ++k) {
-    fusion.clock.t += 1000;
-    other.clock.t += 1000;
+    fusion.clock.now_us += 1000;
+    other.clock.now_us += 1000;
     other.can.tx.clear();
     other.node.tick();
     fusion.can.tx.clear();

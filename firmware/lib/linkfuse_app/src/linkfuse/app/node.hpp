@@ -75,6 +75,26 @@ class Storage {
   virtual ~Storage() = default;
 };
 
+// A Storage in RAM and a Clock set by its owner: for the virtual mount and the tests.
+struct MemoryStorage : Storage {
+  bool has = false;
+  NodeConfig saved{};
+  bool load(NodeConfig& c) override {
+    if (has) c = saved;
+    return has;
+  }
+  bool save(const NodeConfig& c) override {
+    saved = c;
+    has = true;
+    return true;
+  }
+};
+
+struct ManualClock : Clock {
+  std::uint32_t now_us = 0;
+  std::uint32_t micros() override { return now_us; }
+};
+
 class Node {
  public:
   Node(SensorPort& sensors, CanPort& can, Clock& clock, Storage& storage)
