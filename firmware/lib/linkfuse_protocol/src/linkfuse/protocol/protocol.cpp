@@ -364,6 +364,17 @@ bool unpackAck(const CanFrame& f, Ack& a) {
 }
 
 // ---------------------------------------------------------------- STATUS
+// STATUS fields per page, once for both directions: X(page, Status field, generated field).
+#define LF_STATUS_FIELDS(X)                                                                   \
+  X(0, node_id, node_id) X(0, fw_major, fw_major) X(0, fw_minor, fw_minor)                    \
+  X(0, fw_patch, fw_patch) X(0, mode, mode) X(0, temperature_C, temperature_c)                \
+  X(0, reset_cause, reset_cause)                                                              \
+  X(1, config_hash, config_hash) X(1, link_mask, link_mask) X(1, n_joints, n_joints) X(1, role, role) \
+  X(2, uptime_ms, uptime_ms) X(2, sample_rate_hz, sample_rate_hz) X(2, bus_errors, bus_errors) \
+  X(3, samples_taken, samples_taken) X(3, samples_dropped, samples_dropped)                   \
+  X(3, can_tx_overruns, can_tx_overruns)                                                      \
+  X(4, i2c_errors, i2c_errors) X(4, spi_errors, spi_errors) X(4, bus_off_count, bus_off_count)
+
 int packStatus(const Status& s, CanFrame out[kStatusPages]) {
   const std::uint32_t id = makeId(Kind::kStatus, s.node_id);
   if (!id) return 0;
@@ -371,38 +382,9 @@ int packStatus(const Status& s, CanFrame out[kStatusPages]) {
     linkfuse_can_status_t m;
     linkfuse_can_status_init(&m);
     m.page = std::uint8_t(page);
-    switch (page) {
-      case 0:
-        m.node_id = s.node_id;
-        m.fw_major = s.fw_major;
-        m.fw_minor = s.fw_minor;
-        m.fw_patch = s.fw_patch;
-        m.mode = s.mode;
-        m.temperature_c = s.temperature_C;
-        m.reset_cause = s.reset_cause;
-        break;
-      case 1:
-        m.config_hash = s.config_hash;
-        m.link_mask = s.link_mask;
-        m.n_joints = s.n_joints;
-        m.role = s.role;
-        break;
-      case 2:
-        m.uptime_ms = s.uptime_ms;
-        m.sample_rate_hz = s.sample_rate_hz;
-        m.bus_errors = s.bus_errors;
-        break;
-      case 3:
-        m.samples_taken = s.samples_taken;
-        m.samples_dropped = s.samples_dropped;
-        m.can_tx_overruns = s.can_tx_overruns;
-        break;
-      default:
-        m.i2c_errors = s.i2c_errors;
-        m.spi_errors = s.spi_errors;
-        m.bus_off_count = s.bus_off_count;
-        break;
-    }
+#define LF_PUT(pg, ours, theirs) if (page == pg) m.theirs = s.ours;
+    LF_STATUS_FIELDS(LF_PUT)
+#undef LF_PUT
     clear(out[page], id, 8, false);
     if (linkfuse_can_status_pack(out[page].data, &m, 8) != 8) return 0;
   }
@@ -413,40 +395,11 @@ int unpackStatusPage(const CanFrame& f, Status& s) {
   if (classify(f.id).kind != Kind::kStatus || f.len < 8) return -1;
   linkfuse_can_status_t m;
   if (linkfuse_can_status_unpack(&m, f.data, f.len) != 0) return -1;
-  switch (m.page) {
-    case 0:
-      s.node_id = m.node_id;
-      s.fw_major = m.fw_major;
-      s.fw_minor = m.fw_minor;
-      s.fw_patch = m.fw_patch;
-      s.mode = m.mode;
-      s.temperature_C = m.temperature_c;
-      s.reset_cause = m.reset_cause;
-      return 0;
-    case 1:
-      s.config_hash = m.config_hash;
-      s.link_mask = m.link_mask;
-      s.n_joints = m.n_joints;
-      s.role = m.role;
-      return 1;
-    case 2:
-      s.uptime_ms = m.uptime_ms;
-      s.sample_rate_hz = m.sample_rate_hz;
-      s.bus_errors = m.bus_errors;
-      return 2;
-    case 3:
-      s.samples_taken = m.samples_taken;
-      s.samples_dropped = m.samples_dropped;
-      s.can_tx_overruns = m.can_tx_overruns;
-      return 3;
-    case 4:
-      s.i2c_errors = m.i2c_errors;
-      s.spi_errors = m.spi_errors;
-      s.bus_off_count = m.bus_off_count;
-      return 4;
-    default:
-      return -1;
-  }
+  if (m.page >= kStatusPages) return -1;
+#define LF_GET(pg, ours, theirs) if (m.page == pg) s.ours = m.theirs;
+  LF_STATUS_FIELDS(LF_GET)
+#undef LF_GET
+  return m.page;
 }
 
 // ---------------------------------------------------------------- bus budget
