@@ -55,7 +55,14 @@ def test_capture_over_socketcan_fd_in_a_vm():
         sys.exit(cap.wait(timeout=300))
     """)
     (work / "run.py").write_text(script)
-    r = subprocess.run([str(VCAN_VM), "--workdir", str(work), "--timeout", "420", "--", sys.executable, "run.py"],
+    # The guest hides the host's /tmp, /run and /var/tmp: a checkout (and its venv) there must be
+    # shown explicitly.
+    hidden = ("/tmp/", "/run/", "/var/tmp/")
+    extra = ["--rw", str(ROOT)] if str(ROOT).startswith(hidden) else []
+    venv = Path(sys.prefix).resolve()
+    if str(venv).startswith(hidden) and ROOT not in venv.parents:
+        extra += ["--ro", str(venv)]
+    r = subprocess.run([str(VCAN_VM), *extra, "--workdir", str(work), "--timeout", "420", "--", sys.executable, "run.py"],
                        capture_output=True, text=True, timeout=600)
     if r.returncode != 0 and "kvm" not in r.stderr.lower() and "qemu" in r.stderr.lower() and "not found" in r.stderr.lower():
         pytest.skip(f"vcan-vm could not start a VM here: {r.stderr[-300:]}")
