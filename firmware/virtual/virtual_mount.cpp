@@ -186,6 +186,7 @@ int main(int argc, char** argv) {
     cans[i].bus = &bus;
     storage[i].saved.node_id = std::uint8_t(i + 1);
     storage[i].saved.fusion = i == 0;
+    storage[i].saved.timing_master = i == 0;  // node 1 sends SYNC, as on the rig
     storage[i].saved.nodes_on_bus = std::uint8_t(links);
     storage[i].has = true;
     nodes.push_back(new Node(sensors[i], cans[i], clock, storage[i]));  // once, at start-up
@@ -263,12 +264,11 @@ int main(int argc, char** argv) {
         for (int i = 0; i < links; ++i)
           if (alive(i)) nodes[std::size_t(i)]->heartbeat();
       }
-      CanFrame sync;
-      linkfuse::proto::packSync(linkfuse::proto::Sync{std::uint32_t(next), t.t_us}, sync);
-      bus.pending.push_back(sync);
-      deliver();
-      for (int i = 0; i < links; ++i)
+      // Node 1 (the timing master) first: its SYNC reaches the others before they sample.
+      for (int i = 0; i < links; ++i) {
         if (alive(i)) nodes[std::size_t(i)]->tick();
+        if (i == 0) deliver();
+      }
       deliver();
       idle_polls = 0;
     } else if (open && !any_streaming && next == 0) {

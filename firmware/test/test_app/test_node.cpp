@@ -8,6 +8,7 @@
 // chain link has a sample, from its own and a received RAW.
 #include <doctest/doctest.h>
 
+#include <cmath>
 #include <cstring>
 #include <deque>
 #include <vector>
@@ -230,4 +231,94 @@ TEST_CASE("the fusion node streams STATE from its own and a received RAW sample"
   CHECK(st.n_joints == 2);
   CHECK(st.angle_rad[0] == doctest::Approx(-M_PI / 2).epsilon(1e-3));  // at rest on its stop
   CHECK(fusion.node.filter().restEstimate().samples > 0);
+}
+
+TEST_CASE("the timing master sends SYNC each tick and the other mounts stamp RAW in its time") {
+  Rig master;
+  master.node.begin();
+  command(master, proto::Opcode::kSetConfig, floatBits(1.0f), NodeConfig::kTimingMaster);
+  REQUIRE(master.node.config().timing_master);
+  Rig other;
+  other.node.begin();
+  command(other, proto::Opcode::kSetNodeId, 2);
+  command(master, proto::Opcode::kStart);
+  command(other, proto::Opcode::kStart);
+  other.clock.now_us = 777;  // booted later: its own clock is far behind the master's
+  master.can.tx.clear();
+  master.node.tick(123456);  // the timer latched this local time
+  REQUIRE(master.can.count(proto::Kind::kSync) == 1);
+  proto::Sync sync;
+  REQUIRE(proto::unpackSync(master.can.tx.front(), sync));
+  CHECK(sync.master_time_us == 123456);
+  proto::RawSample own;
+  REQUIRE(proto::unpackRawFd(master.can.tx.back(), own));
+  CHECK(own.sample_time_us == 123456);
+  CHECK((own.flags & proto::kRawTimeUnsynced) == 0);
+
+  other.can.tx.clear();
+  other.node.tick();  // before any SYNC: local time, flagged unsynced
+  proto::RawSample before;
+  REQUIRE(proto::unpackRawFd(other.can.tx.back(), before));
+  CHECK((before.flags & proto::kRawTimeUnsynced) != 0);
+  other.can.rx.push_back(master.can.tx.front());
+  other.node.poll();
+  other.clock.now_us += 1000;
+  other.can.tx.clear();
+  other.node.tick();
+  proto::RawSample after;
+  REQUIRE(proto::unpackRawFd(other.can.tx.back(), after));
+  CHECK((after.flags & proto::kRawTimeUnsynced) == 0);
+  CHECK(after.sample_time_us == 123456 + 1000);
+  CHECK(other.can.count(proto::Kind::kSync) == 0);
+  other.node.heartbeat();
+  master.node.heartbeat();
+  CHECK((master.node.status().role & 2) != 0);
+  CHECK((other.node.status().role & 2) == 0);
+}
+
+TEST_CASE("the fusion node keeps streaming STATE when a chain mount goes silent, and counts those steps") {
+  Rig fusion;
+  fusion.node.begin();
+  command(fusion, proto::Opcode::kSetConfig, floatBits(1.0f), NodeConfig::kFusion);
+  Rig other;
+  other.node.begin();
+  command(other, proto::Opcode::kSetNodeId, 2);
+  command(other, proto::Opcode::kStart);
+  command(fusion, proto::Opcode::kStart);
+  int states = 0;
+  for (int k = 0; k < 200; ++k) {
+    fusion.clock.now_us += 1000;
+    other.clock.now_us += 1000;
+    fusion.can.tx.clear();
+    fusion.node.tick();
+    if (k < 100) {  // node 2 dies after 100 ticks
+      other.can.tx.clear();
+      other.node.tick();
+      for (const auto& f : other.can.tx) fusion.can.rx.push_back(f);
+    }
+    fusion.node.poll();
+    states += fusion.can.count(proto::Kind::kState);
+  }
+  CHECK(states == 199);  // one tick behind once node 2 is silent: each step waits for the next tick
+  CHECK(fusion.node.incompleteSteps() == 99);
+  CHECK(std::isfinite(fusion.node.filter().x()(0)));
+  CHECK(std::isfinite(fusion.node.filter().x()(1)));
+}
+
+TEST_CASE("timer ticks the loop missed count as dropped samples; SPI errors and bus-offs reach STATUS") {
+  struct Sensors : MockSensors {
+    std::uint32_t spiErrors() const override { return 70000; }  // saturates the u16 field
+  } sensors;
+  struct Can : MockCan {
+    std::uint32_t busOffCount() const override { return 3; }
+  } can;
+  ManualClock clock;
+  MemoryStorage storage;
+  Node node{sensors, can, clock, storage};
+  node.begin();
+  node.missedTicks(4);
+  node.heartbeat();
+  CHECK(node.status().samples_dropped == 4);
+  CHECK(node.status().spi_errors == 65535);
+  CHECK(node.status().bus_off_count == 3);
 }

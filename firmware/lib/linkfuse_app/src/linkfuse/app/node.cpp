@@ -34,8 +34,8 @@ std::uint32_t NodeConfig::hash() const {
   fnv(h, &node_id, 1);
   fnv(h, &local_links, 1);
   fnv(h, &rate_hz, 2);
-  const std::uint8_t f[2] = {std::uint8_t(fd), std::uint8_t(fusion)};
-  fnv(h, f, 2);
+  const std::uint8_t f[3] = {std::uint8_t(fd), std::uint8_t(fusion), std::uint8_t(timing_master)};
+  fnv(h, f, 3);
   fnv(h, &nominal_bps, 4);
   fnv(h, &data_bps, 4);
   fnv(h, &nodes_on_bus, 1);
@@ -136,6 +136,7 @@ void Node::handleCommand(const proto::Command& c) {
         case NodeConfig::kNodesOnBus: n.nodes_on_bus = std::uint8_t(v); break;
         case NodeConfig::kNominalBps: n.nominal_bps = std::uint32_t(v); break;
         case NodeConfig::kDataBps: n.data_bps = std::uint32_t(v); break;
+        case NodeConfig::kTimingMaster: n.timing_master = v != 0.0f; break;
         default: return ack(c, AckResult::kBadArgument);
       }
       if (!std::isfinite(v) || !n.valid()) return ack(c, AckResult::kBadArgument);
@@ -166,7 +167,7 @@ void Node::poll() {
     if (a.kind == proto::Kind::kCommand && (a.node == 0 || a.node == cfg_.node_id)) {
       proto::Command c;
       if (proto::unpackCommand(f, c)) handleCommand(c);
-    } else if (a.kind == proto::Kind::kSync) {
+    } else if (a.kind == proto::Kind::kSync && !cfg_.timing_master) {
       proto::Sync s;
       if (proto::unpackSync(f, s)) {
         time_offset_us_ = s.master_time_us - clock_.micros();
@@ -183,6 +184,15 @@ void Node::poll() {
 }
 
 void Node::feedFusion(int i, const proto::RawSample& s) {
+  // A second sample of a link before the tick is complete: a mount missed that tick (silent or
+  // killed). Step with what arrived rather than stall the filter on a dead node.
+  if (have_[i]) {
+    ++incomplete_steps_;
+    stepFusion(pending_time_us_);
+  }
+  bool any = false;
+  for (bool h : have_) any = any || h;
+  if (!any) pending_time_us_ = s.sample_time_us;
   for (int a = 0; a < 3; ++a) {
     pending_.gyro_rad_s[i](a) = s.gyro_rad_s[a];
     pending_.accel_m_s2[i](a) = s.accel_m_s2[a];
@@ -190,16 +200,20 @@ void Node::feedFusion(int i, const proto::RawSample& s) {
     pending_.mag_b_uT[i](a) = s.mag_b_uT[a];
   }
   std::uint8_t fl = 0;
-  if (!(s.flags & proto::kRawGyroSaturated)) fl |= est::kSampleGyro;
-  if (!(s.flags & proto::kRawAccelSaturated)) fl |= est::kSampleAccel;
-  if (!(s.flags & (proto::kRawMagAStale | proto::kRawFaultMagA))) fl |= est::kSampleMagA;
-  if (!(s.flags & (proto::kRawMagBStale | proto::kRawFaultMagB))) fl |= est::kSampleMagB;
+  if (!(s.flags & (proto::kRawGyroSaturated | proto::kRawFaultBno))) fl |= est::kSampleGyro;
+  if (!(s.flags & (proto::kRawAccelSaturated | proto::kRawFaultBno))) fl |= est::kSampleAccel;
+  if (!(s.flags & (proto::kRawMagAStale | proto::kRawFaultMagA | proto::kRawMagASaturated))) fl |= est::kSampleMagA;
+  if (!(s.flags & (proto::kRawMagBStale | proto::kRawFaultMagB | proto::kRawMagBSaturated))) fl |= est::kSampleMagB;
   pending_.flags[i] = fl;
   have_[i] = true;
   bool all = true;
   for (bool h : have_) all = all && h;
-  if (!all) return;
-  const std::uint32_t t = s.sample_time_us;
+  if (all) stepFusion(pending_time_us_);
+}
+
+void Node::stepFusion(std::uint32_t t) {
+  for (int i = 0; i < kChainLinks; ++i)
+    if (!have_[i]) pending_.flags[i] = 0;  // no measurement of that link this tick
   const float dt = last_fused_us_ ? float(std::uint32_t(t - last_fused_us_)) * 1e-6f : 1.0f / float(cfg_.rate_hz);
   last_fused_us_ = t;
   ekf_.step(pending_, dt);
@@ -220,9 +234,18 @@ void Node::feedFusion(int i, const proto::RawSample& s) {
   for (int k = 0; k < n; ++k) send(frames[k]);
 }
 
-void Node::tick() {
+void Node::missedTicks(std::uint32_t n) {
+  status_.samples_dropped = sat<std::uint16_t>(std::uint64_t(status_.samples_dropped) + std::uint64_t(n) * cfg_.local_links);
+}
+
+void Node::tick(std::uint32_t local_us) {
   if (!streaming_) return;
-  const std::uint32_t t = clock_.micros() + time_offset_us_;
+  const std::uint32_t t = local_us + (cfg_.timing_master ? 0u : time_offset_us_);
+  if (cfg_.timing_master) {
+    CanFrame sync;
+    if (proto::packSync(proto::Sync{sync_seq_++, t}, sync)) send(sync);
+  }
+  const bool synced = synced_ || cfg_.timing_master;
   for (int l = 0; l < cfg_.local_links; ++l) {
     SensorReading r;
     sensors_.read(l, r);
@@ -230,7 +253,7 @@ void Node::tick() {
     proto::RawSample s;
     s.seq = seq_[l]++;
     s.sample_time_us = t;
-    s.flags = r.flags | (synced_ ? 0 : proto::kRawTimeUnsynced);
+    s.flags = r.flags | (synced ? 0 : proto::kRawTimeUnsynced);
     for (int a = 0; a < 3; ++a) {
       s.accel_m_s2[a] = r.accel_m_s2[a];
       s.gyro_rad_s[a] = r.gyro_rad_s[a];
@@ -259,10 +282,12 @@ void Node::heartbeat() {
   status_.config_hash = cfg_.hash();
   status_.link_mask = std::uint8_t((1u << cfg_.local_links) - 1u);
   status_.n_joints = cfg_.fusion ? kChainLinks : 0;
-  status_.role = std::uint8_t((cfg_.fusion ? 1 : 0) | (cfg_.fd ? 4 : 0));
+  status_.role = std::uint8_t((cfg_.fusion ? 1 : 0) | (cfg_.timing_master ? 2 : 0) | (cfg_.fd ? 4 : 0));
   status_.uptime_ms = (clock_.micros() - boot_us_) / 1000u;
   status_.sample_rate_hz = cfg_.rate_hz;
   status_.i2c_errors = sensors_.i2cErrors();
+  status_.spi_errors = sat<std::uint16_t>(sensors_.spiErrors());
+  status_.bus_off_count = sat<std::uint8_t>(can_.busOffCount());
   status_.bus_errors = sat<std::uint8_t>(can_.busErrors());
   CanFrame pages[proto::kStatusPages];
   const int n = proto::packStatus(status_, pages);

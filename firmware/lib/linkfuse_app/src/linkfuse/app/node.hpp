@@ -24,6 +24,7 @@ struct NodeConfig {
   std::uint16_t rate_hz = 1000;      // RAW sample rate per link
   bool fd = true;                    // CAN FD (else classic fragments)
   bool fusion = false;               // runs the estimator and streams STATE
+  bool timing_master = false;        // sends SYNC every tick; the others align their clocks to it
   std::uint32_t nominal_bps = 1000000;
   std::uint32_t data_bps = 5000000;
   std::uint8_t nodes_on_bus = 2;     // for the bus budget
@@ -31,7 +32,7 @@ struct NodeConfig {
   std::uint8_t chain_node[kChainLinks] = {1, 2};
   std::uint8_t chain_link[kChainLinks] = {0, 0};
   // Configuration keys for SET_CONFIG (arg2), value as float32 bits in arg.
-  enum Key : std::uint16_t { kLocalLinks = 1, kFd = 2, kFusion = 3, kNodesOnBus = 4, kNominalBps = 5, kDataBps = 6 };
+  enum Key : std::uint16_t { kLocalLinks = 1, kFd = 2, kFusion = 3, kNodesOnBus = 4, kNominalBps = 5, kDataBps = 6, kTimingMaster = 7 };
 
   std::uint32_t hash() const;  // FNV-1a over the fields, in a fixed order
   bool valid() const;
@@ -51,6 +52,7 @@ class SensorPort {
   // Reads one link's sensors; a missing or failing chip sets its fault flag and the rest is read.
   virtual void read(int local_link, SensorReading& out) = 0;
   virtual std::uint32_t i2cErrors() const = 0;
+  virtual std::uint32_t spiErrors() const { return 0; }
   virtual ~SensorPort() = default;
 };
 
@@ -59,6 +61,7 @@ class CanPort {
   virtual bool send(const CanFrame& f) = 0;      // false: TX queue full (counted as overrun)
   virtual bool receive(CanFrame& f) = 0;         // false: nothing pending
   virtual std::uint32_t busErrors() const = 0;
+  virtual std::uint32_t busOffCount() const { return 0; }  // bus-off events recovered from
   virtual ~CanPort() = default;
 };
 
@@ -106,7 +109,13 @@ class Node {
   void poll();
   // One sample tick: read every local link, send RAW; the fusion node steps the filter once all
   // chain links have a sample for this tick and sends STATE.
-  void tick();
+  void tick() { tick(clock_.micros()); }
+  // The same, for a tick the platform's sample timer latched at local time local_us (the
+  // sample time in RAW is the time of the timer interrupt, not of the late read).
+  void tick(std::uint32_t local_us);
+  // Timer ticks the main loop could not serve (it was busy past the next tick): counted as
+  // dropped samples, so a slow loop is visible in STATUS instead of silently lowering the rate.
+  void missedTicks(std::uint32_t n);
   // STATUS, all pages (call at 1-10 Hz).
   void heartbeat();
 
@@ -115,6 +124,9 @@ class Node {
   const proto::Status& status() const { return status_; }
   bool rebootRequested() const { return reboot_requested_; }
   const est::PlanarEkf<kChainLinks, float>& filter() const { return ekf_; }
+  // Fusion steps taken with a chain link missing (its mount silent for a tick): the filter
+  // predicts through and uses the links that did report.
+  std::uint32_t incompleteSteps() const { return incomplete_steps_; }
   // Bus load of the configuration (worst case) and whether it is within the limit.
   double busLoad() const;
 
@@ -123,6 +135,7 @@ class Node {
   void ack(const proto::Command& c, proto::AckResult r);
   bool send(const CanFrame& f);
   void feedFusion(int chain_index, const proto::RawSample& s);
+  void stepFusion(std::uint32_t sample_time_us);
   void setupFilter();
   proto::BusConfig busConfig(const NodeConfig& c) const;
 
@@ -143,7 +156,10 @@ class Node {
   est::Sample<kChainLinks, float> pending_{};
   bool have_[kChainLinks] = {};
   std::uint32_t last_fused_us_ = 0;
+  std::uint32_t pending_time_us_ = 0;  // sample time of the tick being collected
   std::uint16_t state_seq_ = 0;
+  std::uint32_t incomplete_steps_ = 0;
+  std::uint32_t sync_seq_ = 0;
 };
 
 }  // namespace linkfuse::app
