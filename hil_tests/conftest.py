@@ -10,7 +10,11 @@ import pytest
 
 
 def pytest_addoption(parser):
-    parser.addoption("--can", default=None, help="python-can SocketCAN channel of a real rig (HIL tests)")
+    parser.addoption("--can", default=None, help="python-can channel of a real rig (HIL tests), e.g. can0")
+    parser.addoption("--interface", default="socketcan", help="python-can interface for --can (default socketcan)")
+    parser.addoption("--rig-nodes", type=int, default=2, help="sensor mounts expected on the rig (default 2)")
+    parser.addoption("--guided", action="store_true",
+                     help="run the operator-guided HIL checks (the test asks you to swing the rig)")
 
 
 @pytest.fixture
@@ -19,3 +23,16 @@ def rig_channel(request):
     if not ch:
         pytest.skip("no rig attached: run with --can CH to test against real sensor mounts")
     return ch
+
+
+@pytest.fixture
+def rig_bus(request, rig_channel):
+    import can
+
+    iface = request.config.getoption("--interface")
+    try:
+        bus = can.Bus(interface=iface, channel=rig_channel, fd=True)
+    except Exception as e:  # noqa: BLE001 - any adapter error: say which and why
+        pytest.fail(f"cannot open the rig's CAN channel {iface}:{rig_channel}: {e}")
+    yield bus
+    bus.shutdown()

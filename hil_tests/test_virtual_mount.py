@@ -5,7 +5,8 @@ Conventions: two mounts in one process (node 1 = link 1 and fusion node, node 2 
 FD, the simulator's per-sensor readings as the sensors. What this proves: `pio run -e
 virtual_mount` builds; discovery finds both nodes from STATUS with the firmware version; every
 sample arrives (sequence continuity, nothing lost or duplicated); the fused STATE follows the
-simulated truth within a stated RMSE; a configuration command during streaming is refused.
+simulated truth within a stated RMSE; a configuration command during streaming is refused; the
+HIL rig checks (test_rig.py) pass on the virtual rig.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ import can
 import numpy as np
 import pytest
 
+from linkfuse import rigcheck
 from linkfuse.capture.candump import read_log
 from linkfuse.capture.live import capture, send_command
 from linkfuse.capture.session import load_table
@@ -83,6 +85,13 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
     acks = decoder.decode(frames, "ACK")
     sel = acks["token"] == 9
     assert sel.sum() == 2 and np.all(acks["result"][sel] == 1)  # REFUSED_STREAMING from both mounts
+    # The rig checks that test_rig.py runs on a real rig, here on the virtual one: mounts, rates,
+    # static noise in the latched rest (0-0.5 s), the swing after the impact (1.2 s).
+    session = tmp_path / "s"
+    assert rigcheck.check_nodes(summary, expected_nodes=2, firmware="0.1.0") == []
+    assert rigcheck.check_rates(session) == []
+    assert rigcheck.check_static_noise(session, 0.05, 0.45) == []
+    assert rigcheck.check_swing(session, 1.1, 1.8) == []
 
 
 def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path):

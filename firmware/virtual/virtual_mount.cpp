@@ -1,21 +1,37 @@
 // Virtual mount: the mount application (firmware/lib/linkfuse_app) on a PC, with sensors fed
-// from a simulated sensor stream and a CAN transport that runs here: the program is an slcan
-// adapter on a pseudo-terminal (CANable-2 style: t/d/b frames, O/C/S/Y commands) and the bus
-// behind it, carrying one mount per link (node i+1 = link i; node 1 is the fusion node).
+// from a simulated sensor stream (linkfuse.sim.stream.write_sensor_stream), one mount per link
+// (node i+1 = link i; node 1 is the fusion node and the timing master), over one of two
+// transports:
 //
-//   pio run -e virtual_mount
-//   .pio/build/virtual_mount/program --sensors stream.txt      # prints the pty path, then runs
-//   python host/capture.py --interface slcan --channel /dev/pts/N --start ...
+//   slcan on a pseudo-terminal (default): the program is a CANable-2 style adapter (t/d/b frames,
+//     O/C/S/Y commands) plus the bus behind it, carrying every mount of the stream in one process.
+//     It runs as fast as the host reads (the pty's flow control).
+//       .pio/build/virtual_mount/program --sensors stream.txt          # prints the pty path
+//       python host/capture.py --interface slcan --channel /dev/pts/N --start ...
 //
-// It runs as fast as the host reads (the pty's flow control), which may be slower than real time:
-// the frames carry their own timestamps.
+//   SocketCAN (--socketcan IFACE, where the kernel has CAN, e.g. vcan0): each process carries the
+//     mounts named by --nodes, so a rig is several processes on one bus. The process with node 1
+//     ticks at --pace ticks per second of wall time and sends SYNC; the others sample on each SYNC
+//     (as a mount's timer locked to SYNC would), tick k = SYNC counter k.
+//       program --sensors s.txt --socketcan vcan0 --nodes 1 --pace 200 &
+//       program --sensors s.txt --socketcan vcan0 --nodes 2 &
+//       python host/capture.py --can vcan0 --start ...
+//
+// Either way the frames carry their own (simulated) timestamps, so running slower than real time
+// changes nothing but the wall-clock duration.
 #include <fcntl.h>
+#include <linux/can.h>
+#include <linux/can/raw.h>
+#include <net/if.h>
+#include <sys/ioctl.h>
+#include <sys/socket.h>
 #include <poll.h>
 #include <unistd.h>
 
 #include <cerrno>
 #include <cstdio>
 #include <cstdlib>
+#include <chrono>
 #include <cstring>
 #include <deque>
 #include <string>
@@ -145,34 +161,137 @@ std::vector<Tick> loadStream(const char* path, int& links) {
   return ticks;
 }
 
+// A raw CAN socket with FD frames enabled. Returns -1 (and says why) when the kernel has no CAN.
+int openSocketcan(const char* iface) {
+  const int fd = socket(PF_CAN, SOCK_RAW, CAN_RAW);
+  if (fd < 0) {
+    std::fprintf(stderr, "virtual_mount: no SocketCAN here (socket: %s)\n", std::strerror(errno));
+    return -1;
+  }
+  const int on = 1;
+  if (setsockopt(fd, SOL_CAN_RAW, CAN_RAW_FD_FRAMES, &on, sizeof on) < 0) {
+    std::fprintf(stderr, "virtual_mount: %s: no CAN FD (%s)\n", iface, std::strerror(errno));
+    close(fd);
+    return -1;
+  }
+  ifreq ifr{};
+  std::snprintf(ifr.ifr_name, sizeof ifr.ifr_name, "%s", iface);
+  if (ioctl(fd, SIOCGIFINDEX, &ifr) < 0) {
+    std::fprintf(stderr, "virtual_mount: no CAN interface %s (%s)\n", iface, std::strerror(errno));
+    close(fd);
+    return -1;
+  }
+  sockaddr_can addr{};
+  addr.can_family = AF_CAN;
+  addr.can_ifindex = ifr.ifr_ifindex;
+  if (bind(fd, reinterpret_cast<sockaddr*>(&addr), sizeof addr) < 0) {
+    std::fprintf(stderr, "virtual_mount: bind %s: %s\n", iface, std::strerror(errno));
+    close(fd);
+    return -1;
+  }
+  fcntl(fd, F_SETFL, fcntl(fd, F_GETFL) | O_NONBLOCK);
+  return fd;
+}
+
+bool socketcanWrite(int fd, const CanFrame& f) {
+  canfd_frame m{};
+  m.can_id = f.id;
+  m.len = f.len;
+  if (f.fd) m.flags = CANFD_BRS;
+  std::memcpy(m.data, f.data, f.len);
+  const std::size_t n = f.fd ? CANFD_MTU : CAN_MTU;
+  for (int attempt = 0; attempt < 1000; ++attempt) {  // vcan: the socket buffer drains quickly
+    if (write(fd, &m, n) == ssize_t(n)) return true;
+    if (errno != ENOBUFS && errno != EAGAIN) return false;
+    usleep(100);
+  }
+  return false;
+}
+
+bool socketcanRead(int fd, CanFrame& f) {
+  canfd_frame m{};
+  const ssize_t n = read(fd, &m, sizeof m);
+  if (n != ssize_t(CANFD_MTU) && n != ssize_t(CAN_MTU)) return false;
+  if (m.can_id & (CAN_EFF_FLAG | CAN_RTR_FLAG | CAN_ERR_FLAG)) return false;  // not ours
+  f = CanFrame{};
+  f.id = m.can_id & CAN_SFF_MASK;
+  f.fd = n == ssize_t(CANFD_MTU);
+  f.len = std::uint8_t(m.len > 64 ? 64 : m.len);
+  std::memcpy(f.data, m.data, f.len);
+  return true;
+}
+
+double wallSeconds() {
+  using namespace std::chrono;
+  return duration<double>(steady_clock::now().time_since_epoch()).count();
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   const char* stream = nullptr;
+  const char* socketcan = nullptr;
+  const char* node_list = nullptr;
   double idle_exit_s = 5.0;
+  double pace_hz = 200.0;  // SocketCAN: ticks per wall-clock second (the pty is paced by its reader)
   // Fault injection for the SIL tests.
   int drop_every = 0;                      // drop every k-th frame on the transport
   int stop_node = 0, stop_tick = -1;       // node NODE goes silent (killed) at tick TICK
   int dead_node = 0, dead_tick = -1;       // node NODE's sensors stop answering at tick TICK
   for (int i = 1; i + 1 < argc; ++i) {
     if (!std::strcmp(argv[i], "--sensors")) stream = argv[++i];
+    else if (!std::strcmp(argv[i], "--socketcan")) socketcan = argv[++i];
+    else if (!std::strcmp(argv[i], "--nodes")) node_list = argv[++i];
+    else if (!std::strcmp(argv[i], "--pace")) pace_hz = std::atof(argv[++i]);
     else if (!std::strcmp(argv[i], "--idle-exit")) idle_exit_s = std::atof(argv[++i]);
     else if (!std::strcmp(argv[i], "--drop-every")) drop_every = std::atoi(argv[++i]);
     else if (!std::strcmp(argv[i], "--kill-node")) std::sscanf(argv[++i], "%d:%d", &stop_node, &stop_tick);
     else if (!std::strcmp(argv[i], "--sensor-dead")) std::sscanf(argv[++i], "%d:%d", &dead_node, &dead_tick);
   }
-  if (!stream) {
-    std::fprintf(stderr, "usage: %s --sensors STREAM.txt [--idle-exit SECONDS]\n", argv[0]);
+  if (!stream || pace_hz <= 0) {
+    std::fprintf(stderr,
+                 "usage: %s --sensors STREAM.txt [--socketcan IFACE [--nodes 1,2] [--pace TICKS_PER_S]]\n"
+                 "       [--idle-exit SECONDS] [--drop-every K] [--kill-node N:TICK] [--sensor-dead N:TICK]\n",
+                 argv[0]);
     return 2;
   }
   int links = 0;
   const std::vector<Tick> ticks = loadStream(stream, links);
-  const int master = posix_openpt(O_RDWR | O_NOCTTY);
-  if (master < 0 || grantpt(master) || unlockpt(master)) {
-    std::perror("virtual_mount: pty");
-    return 1;
+  // Which of the stream's mounts this process carries (all of them by default).
+  bool mine[kMaxLinks] = {};
+  int n_mine = 0;
+  for (int i = 0; i < links; ++i) mine[i] = node_list == nullptr;
+  if (node_list) {
+    for (const char* c = node_list; *c; ++c)
+      if (*c >= '1' && *c < '1' + links) mine[*c - '1'] = true;
+      else if (*c != ',') {
+        std::fprintf(stderr, "virtual_mount: --nodes %s: nodes are 1..%d\n", node_list, links);
+        return 2;
+      }
   }
-  std::printf("%s\n", ptsname(master));
+  for (bool m : mine) n_mine += m;
+  if (n_mine == 0) {
+    std::fprintf(stderr, "virtual_mount: no node to carry\n");
+    return 2;
+  }
+  const bool is_master = mine[0];  // node 1: the timing master drives the ticks
+
+  int fd = -1;
+  if (socketcan) {
+    fd = openSocketcan(socketcan);
+    if (fd < 0) return 1;
+  } else {
+    if (!is_master || n_mine != links) {
+      std::fprintf(stderr, "virtual_mount: --nodes needs --socketcan (the pty adapter carries the whole rig)\n");
+      return 2;
+    }
+    fd = posix_openpt(O_RDWR | O_NOCTTY);
+    if (fd < 0 || grantpt(fd) || unlockpt(fd)) {
+      std::perror("virtual_mount: pty");
+      return 1;
+    }
+    std::printf("%s\n", ptsname(fd));
+  }
   std::fflush(stdout);
 
   Bus bus;
@@ -180,8 +299,9 @@ int main(int argc, char** argv) {
   StreamSensors sensors[kMaxLinks];
   MountCan cans[kMaxLinks];
   MemoryStorage storage[kMaxLinks];
-  std::vector<Node*> nodes;
+  Node* nodes[kMaxLinks] = {};
   for (int i = 0; i < links; ++i) {
+    if (!mine[i]) continue;
     sensors[i].link_index = i;
     cans[i].bus = &bus;
     storage[i].saved.node_id = std::uint8_t(i + 1);
@@ -189,18 +309,22 @@ int main(int argc, char** argv) {
     storage[i].saved.timing_master = i == 0;  // node 1 sends SYNC, as on the rig
     storage[i].saved.nodes_on_bus = std::uint8_t(links);
     storage[i].has = true;
-    nodes.push_back(new Node(sensors[i], cans[i], clock, storage[i]));  // once, at start-up
-    nodes.back()->begin();
+    nodes[i] = new Node(sensors[i], cans[i], clock, storage[i]);  // once, at start-up
+    nodes[i]->begin();
   }
+  auto forEach = [&](auto fn) {
+    for (int i = 0; i < links; ++i)
+      if (nodes[i]) fn(i, *nodes[i]);
+  };
   std::string inbuf;
-  bool open = false;
-  std::size_t next = 0;
+  bool open = socketcan != nullptr;  // the pty opens with the host's O command
+  std::size_t next = 0;              // next tick of the stream
   std::uint32_t last_status_us = 0;
-  int idle_polls = 0;
-  auto writeAll = [&](const std::string& s) {
+  double idle_since = wallSeconds(), last_hb_wall = 0, t_stream0 = 0;
+  auto writeAll = [&](const std::string& str) {
     std::size_t off = 0;
-    while (off < s.size()) {
-      const ssize_t w = write(master, s.data() + off, s.size() - off);
+    while (off < str.size()) {
+      const ssize_t w = write(fd, str.data() + off, str.size() - off);
       if (w < 0) {
         if (errno == EINTR || errno == EAGAIN) continue;
         return false;
@@ -210,78 +334,104 @@ int main(int argc, char** argv) {
     return true;
   };
   long transported = 0;
-  auto deliver = [&]() {  // mount frames: to the other mounts and out through the adapter
+  auto deliver = [&]() {  // mount frames: to the other local mounts and out on the transport
     while (!bus.pending.empty()) {
       const CanFrame f = bus.pending.front();
       bus.pending.pop_front();
-      for (int i = 0; i < links; ++i) cans[i].rx.push_back(f);
+      forEach([&](int i, Node&) { cans[i].rx.push_back(f); });
       if (!open) continue;
       if (drop_every > 0 && ++transported % drop_every == 0) continue;  // lost on the transport
-      if (!writeAll(toSlcan(f))) std::exit(0);  // the host closed the port
+      const bool ok = socketcan ? socketcanWrite(fd, f) : writeAll(toSlcan(f));
+      if (!ok && !socketcan) std::exit(0);  // the host closed the port
     }
-    for (Node* n : nodes) n->poll();
+    forEach([](int, Node& n) { n.poll(); });
+  };
+  auto anyStreaming = [&] {
+    bool any = false;
+    forEach([&](int, Node& n) { any = any || n.streaming(); });
+    return any;
+  };
+  // One tick of the stream on this process's mounts (the master's first: its SYNC reaches the
+  // others before they sample).
+  auto doTick = [&](std::size_t k) {
+    const Tick& t = ticks[k];
+    clock.now_us = t.t_us;
+    for (int i = 0; i < links; ++i) sensors[i].tick = &t;
+    const int tick_no = int(k) + 1;
+    if (dead_node >= 1 && dead_node <= links && tick_no == dead_tick + 1) sensors[dead_node - 1].dead = true;
+    auto alive = [&](int i) { return !(stop_node == i + 1 && tick_no > stop_tick); };
+    if (k == 0 || t.t_us - last_status_us >= 500000u) {
+      last_status_us = t.t_us;
+      forEach([&](int i, Node& n) {
+        if (alive(i)) n.heartbeat();
+      });
+    }
+    forEach([&](int i, Node& n) {
+      if (alive(i)) n.tick();
+      if (i == 0) deliver();
+    });
+    deliver();
+  };
+  auto onBusFrame = [&](const CanFrame& f) {
+    // A follower samples on the master's SYNC: its clock first, so SYNC aligns to this tick.
+    const auto a = linkfuse::proto::classify(f.id);
+    linkfuse::proto::Sync sy;
+    const bool sync = !is_master && a.kind == linkfuse::proto::Kind::kSync && linkfuse::proto::unpackSync(f, sy);
+    if (sync && sy.counter < ticks.size()) clock.now_us = ticks[sy.counter].t_us;
+    forEach([&](int i, Node&) { cans[i].rx.push_back(f); });
+    forEach([](int, Node& n) { n.poll(); });
+    if (sync && sy.counter < ticks.size() && anyStreaming()) {
+      next = sy.counter + 1;
+      doTick(sy.counter);
+    }
   };
   for (;;) {
-    pollfd pfd{master, POLLIN, 0};
-    bool streaming_now = false;
-    for (Node* n : nodes) streaming_now = streaming_now || n->streaming();
-    const int pr = poll(&pfd, 1, open && streaming_now && next < ticks.size() ? 0 : 50);
+    const bool streaming_now = anyStreaming();
+    const bool master_due = is_master && open && streaming_now && next < ticks.size() &&
+                            (!socketcan || wallSeconds() - t_stream0 >= double(next) / pace_hz);
+    pollfd pfd{fd, POLLIN, 0};
+    const int pr = poll(&pfd, 1, master_due ? 0 : (socketcan ? 1 : 50));
     if (pr > 0 && (pfd.revents & POLLIN)) {
-      char buf[512];
-      const ssize_t n = read(master, buf, sizeof buf);
-      if (n > 0) {
-        inbuf.append(buf, std::size_t(n));
-        std::size_t pos;
-        while ((pos = inbuf.find('\r')) != std::string::npos) {
-          const std::string line = inbuf.substr(0, pos);
-          inbuf.erase(0, pos + 1);
-          if (line == "O") open = true;
-          else if (line == "C") open = false;
-          CanFrame f;
-          if (fromSlcan(line, f)) {
-            for (int i = 0; i < links; ++i) cans[i].rx.push_back(f);
-            for (Node* nd : nodes) nd->poll();
-          } else if (!line.empty()) {
-            writeAll("\r");  // slcan: acknowledge a command
+      if (socketcan) {
+        CanFrame f;
+        while (socketcanRead(fd, f)) onBusFrame(f);
+      } else {
+        char buf[512];
+        const ssize_t n = read(fd, buf, sizeof buf);
+        if (n > 0) {
+          inbuf.append(buf, std::size_t(n));
+          std::size_t pos;
+          while ((pos = inbuf.find('\r')) != std::string::npos) {
+            const std::string line = inbuf.substr(0, pos);
+            inbuf.erase(0, pos + 1);
+            if (line == "O") open = true;
+            else if (line == "C") open = false;
+            CanFrame f;
+            if (fromSlcan(line, f)) onBusFrame(f);
+            else if (!line.empty()) writeAll("\r");  // slcan: acknowledge a command
           }
         }
       }
+      idle_since = wallSeconds();
     }
     deliver();
-    const bool any_streaming = [&] {
-      for (Node* n : nodes)
-        if (n->streaming()) return true;
-      return false;
-    }();
-    if (open && any_streaming && next < ticks.size()) {
-      const Tick& t = ticks[next++];
-      clock.now_us = t.t_us;
-      for (int i = 0; i < links; ++i) sensors[i].tick = &t;
-      if (dead_node >= 1 && dead_node <= links && int(next) == dead_tick + 1) sensors[dead_node - 1].dead = true;
-      auto alive = [&](int i) { return !(stop_node == i + 1 && int(next) > stop_tick); };
-      if (next == 1 || t.t_us - last_status_us >= 500000u) {
-        last_status_us = t.t_us;
-        for (int i = 0; i < links; ++i)
-          if (alive(i)) nodes[std::size_t(i)]->heartbeat();
-      }
-      // Node 1 (the timing master) first: its SYNC reaches the others before they sample.
-      for (int i = 0; i < links; ++i) {
-        if (alive(i)) nodes[std::size_t(i)]->tick();
-        if (i == 0) deliver();
-      }
-      deliver();
-      idle_polls = 0;
-    } else if (open && !any_streaming && next == 0) {
+    if (master_due) {
+      if (next == 0) t_stream0 = wallSeconds();
+      doTick(next++);
+      idle_since = wallSeconds();
+    } else if (open && !streaming_now && next == 0 && wallSeconds() - last_hb_wall >= 0.5) {
       // before START: heartbeats so the host can discover the mounts
-      static int hb = 0;
-      if (++hb % 10 == 0) {
-        for (Node* n : nodes) n->heartbeat();
-        deliver();
-      }
-    } else if (next >= ticks.size()) {
-      if (++idle_polls * 0.05 > idle_exit_s) break;  // the stream is over and the host is quiet
+      last_hb_wall = wallSeconds();
+      forEach([](int, Node& n) { n.heartbeat(); });
+      deliver();
+    }
+    if (next >= ticks.size() || (!is_master && next > 0 && !streaming_now)) {
+      if (wallSeconds() - idle_since > idle_exit_s) break;  // the stream is over and the bus is quiet
+    } else if (!open && wallSeconds() - idle_since > 3600) {
+      break;
     }
   }
-  for (Node* n : nodes) delete n;
+  forEach([](int, Node& n) { delete &n; });
+  if (!socketcan) close(fd);
   return 0;
 }

@@ -75,7 +75,8 @@ def nodes_from_status(status: dict[str, np.ndarray]) -> dict[int, dict]:
         s = status["node"] == node
         info: dict = {}
         for key in ("fw_major", "fw_minor", "fw_patch", "config_hash", "mode", "link_mask", "n_joints", "role",
-                    "sample_rate_hz", "samples_dropped", "i2c_errors", "reset_cause", "uptime_ms"):
+                    "sample_rate_hz", "samples_dropped", "i2c_errors", "spi_errors", "bus_off_count", "reset_cause",
+                    "uptime_ms"):
             v = status[key][s]
             v = v[~np.isnan(v)]
             if len(v):
