@@ -123,3 +123,30 @@ def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path)
     assert 300 <= n_fault <= 400  # ticks 800..1199, minus the dropped ones
     ev = load_table(tmp_path / "f", "events")
     assert {"node_silent", "sensor_fault", "lost"} <= set(ev["kind"])
+
+
+def test_a_hung_mount_is_reset_by_its_watchdog_and_the_reset_is_reported(program, tmp_path):
+    """Node 2 hangs at tick 700 (after a STATUS at 500 ms uptime); its watchdog resets it 1 s
+    later: it reports reset cause WATCHDOG in STATUS, comes up idle, and the capture records the
+    reset (uptime went back); node 1 streams on."""
+    run = sled_run(1.43, "uniform", seed=5)
+    ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=2500)
+    proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60",
+                             "--hang-node", "2:700"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        pty = proc.stdout.readline().strip()
+        bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
+        try:
+            summary = capture(bus, tmp_path / "w", quiet=True, discover_s=1.0, start=True, duration=16)
+        finally:
+            bus.shutdown()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert summary["node_resets"].get("2") == 1 and not summary["node_resets"].get("1")
+    assert summary["nodes"]["2"]["reset_cause"] == 1       # WATCHDOG, from node 2's STATUS
+    assert summary["nodes"]["2"]["mode"] == 0              # idle after the reset
+    assert summary["loss"]["2/0"]["samples"] == 700 and summary["loss"]["2/0"]["lost"] == 0
+    assert summary["loss"]["1/0"]["samples"] == ticks
+    ev = load_table(tmp_path / "w", "events")
+    assert "node_reset" in set(ev["kind"])

@@ -238,6 +238,7 @@ int main(int argc, char** argv) {
   int drop_every = 0;                      // drop every k-th frame on the transport
   int stop_node = 0, stop_tick = -1;       // node NODE goes silent (killed) at tick TICK
   int dead_node = 0, dead_tick = -1;       // node NODE's sensors stop answering at tick TICK
+  int hang_node = 0, hang_tick = -1;       // node NODE hangs at tick TICK; its watchdog (1 s) resets it
   for (int i = 1; i + 1 < argc; ++i) {
     if (!std::strcmp(argv[i], "--sensors")) stream = argv[++i];
     else if (!std::strcmp(argv[i], "--socketcan")) socketcan = argv[++i];
@@ -247,11 +248,13 @@ int main(int argc, char** argv) {
     else if (!std::strcmp(argv[i], "--drop-every")) drop_every = std::atoi(argv[++i]);
     else if (!std::strcmp(argv[i], "--kill-node")) std::sscanf(argv[++i], "%d:%d", &stop_node, &stop_tick);
     else if (!std::strcmp(argv[i], "--sensor-dead")) std::sscanf(argv[++i], "%d:%d", &dead_node, &dead_tick);
+    else if (!std::strcmp(argv[i], "--hang-node")) std::sscanf(argv[++i], "%d:%d", &hang_node, &hang_tick);
   }
   if (!stream || pace_hz <= 0) {
     std::fprintf(stderr,
                  "usage: %s --sensors STREAM.txt [--socketcan IFACE [--nodes 1,2] [--pace TICKS_PER_S]]\n"
-                 "       [--idle-exit SECONDS] [--drop-every K] [--kill-node N:TICK] [--sensor-dead N:TICK]\n",
+                 "       [--idle-exit SECONDS] [--drop-every K] [--kill-node N:TICK] [--sensor-dead N:TICK]\n"
+                 "       [--hang-node N:TICK]\n",
                  argv[0]);
     return 2;
   }
@@ -359,7 +362,15 @@ int main(int argc, char** argv) {
     for (int i = 0; i < links; ++i) sensors[i].tick = &t;
     const int tick_no = int(k) + 1;
     if (dead_node >= 1 && dead_node <= links && tick_no == dead_tick + 1) sensors[dead_node - 1].dead = true;
-    auto alive = [&](int i) { return !(stop_node == i + 1 && tick_no > stop_tick); };
+    // A hung node is silent until its watchdog (1 s = 1000 ticks at 1 kHz) resets it: it boots
+    // again with reset cause WATCHDOG and, like the firmware, comes up idle.
+    constexpr int kWatchdogTicks = 1000;
+    if (hang_node >= 1 && hang_node <= links && nodes[hang_node - 1] && tick_no == hang_tick + kWatchdogTicks)
+      nodes[hang_node - 1]->begin(1 /* WATCHDOG */);
+    auto alive = [&](int i) {
+      const bool hung = hang_node == i + 1 && tick_no > hang_tick && tick_no < hang_tick + kWatchdogTicks;
+      return !(stop_node == i + 1 && tick_no > stop_tick) && !hung;
+    };
     if (k == 0 || t.t_us - last_status_us >= 500000u) {
       last_status_us = t.t_us;
       forEach([&](int i, Node& n) {
