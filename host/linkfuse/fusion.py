@@ -68,6 +68,12 @@ for _m in ("conventional", "dmf", "proposed"):
     SENSOR_SETS[f"{_m}+rest"] = dict(SENSOR_SETS[_m], rest_zeroing=True)
 # Control: no magnetometer at all, so a gain can be attributed to the sensor that earned it.
 SENSOR_SETS["control:gyro+accel+rest"] = dict(SENSOR_SETS["dmf"], mag_model="none", rest_zeroing=True)
+# Beyond the thesis (issue #8), on top of rest zeroing: adaptive rate noise (the model missed an
+# impact: the gyro innovation goes into the rates) and gyro scale-factor states (which need it).
+for _m in ("dmf", "proposed", "control:gyro+accel"):
+    SENSOR_SETS[f"{_m}+rest+arn"] = dict(SENSOR_SETS[f"{_m}+rest"], adaptive_rate_noise=True)
+    SENSOR_SETS[f"{_m}+rest+scale"] = dict(SENSOR_SETS[f"{_m}+rest"], estimate_gyro_scale=True)
+    SENSOR_SETS[f"{_m}+rest+arn+scale"] = dict(SENSOR_SETS[f"{_m}+rest+arn"], estimate_gyro_scale=True)
 
 # The tuning grids, 24 points for every method. EKF: process noise x magnetometer trust x
 # accelerometer trust (the datasheet noise, or 10x to let a filter discount accelerometer offsets;

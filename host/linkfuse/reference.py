@@ -35,14 +35,19 @@ class ReferenceEkf:
         self.T = np.tril(np.ones((n, n)))  # theta = T q
         s = p["sensors"]
         self.bias = s["estimate_gyro_bias"]
-        self.x = np.zeros(4 * n)
+        self.scale = s.get("estimate_gyro_scale", False)
+        self.x = np.zeros(5 * n)  # [q | qd | b_g | k_g | clones]
         self.x[:n] = [l["q0_rad"] for l in L]
-        d = np.zeros(4 * n)
+        d = np.zeros(5 * n)
         d[:n] = p["sigma0_angle_rad"] ** 2
         d[n:2 * n] = p["sigma0_rate_rad_s"] ** 2
         if self.bias:
             d[2 * n:3 * n] = p["sigma0_gyro_bias_rad_s"] ** 2
+        self.scale_links = np.array([self.scale and (i > 0 or s.get("gyro_scale_base_link", False))
+                                     for i in range(n)], dtype=float)
+        d[3 * n:4 * n] = self.scale_links * p["sigma0_gyro_scale"] ** 2
         self.P = np.diag(d)
+        self.scale_hold_s = 0.0  # scale states held (zero gain) after a model-error event
         self.ref = [None] * n  # magnetometer reference (vector, variance)
         self.gate_run = [0, 0, 0]
         self.status = 0
@@ -77,13 +82,15 @@ class ReferenceEkf:
         Minv = np.linalg.inv(self.mass(z[:n]))
         W = p["torque_psd_N2m2s"] * Minv @ Minv.T
         Q = np.block([[dt ** 3 / 3 * W, dt ** 2 / 2 * W], [dt ** 2 / 2 * W, dt * W]])
-        F = np.eye(4 * n)
+        F = np.eye(5 * n)
         F[:2 * n, :2 * n] = Phi
         self.x[:2 * n] = self.rk4(z, dt)
+        self.scale_hold_s = max(0.0, self.scale_hold_s - dt)
         self.P = F @ self.P @ F.T
         self.P[:2 * n, :2 * n] += Q
         if self.bias:
             self.P[2 * n:3 * n, 2 * n:3 * n] += np.eye(n) * p["gyro_bias_rw_rad_s_sqrt_s"] ** 2 * dt
+        self.P[3 * n:4 * n, 3 * n:4 * n] += np.diag(self.scale_links) * p["gyro_scale_rw_per_sqrt_s"] ** 2 * dt
         self.clamp()
 
     def clamp(self):
@@ -100,9 +107,13 @@ class ReferenceEkf:
         if gate > 0:
             if np.any(y * y > gate * gate * np.diag(S)) and self.gate_run[kind] < self.p["gate_max_consecutive"]:
                 self.gate_run[kind] += 1
+                self.scale_hold_s = self.p["scale_hold_s"]
                 return False
             self.gate_run[kind] = 0
         K = self.P @ H.T @ np.linalg.inv(S)
+        if self.scale_hold_s > 0:
+            n = self.n
+            K[3 * n:4 * n] = 0  # Schmidt: the scale states are held; Joseph below is valid for any K
         self.x = self.x + K @ y
         I_KH = np.eye(len(self.x)) - K @ H
         self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
@@ -119,7 +130,7 @@ class ReferenceEkf:
     def gyro_innov(self, x, z, use):
         n = self.n
         w = self.T @ x[n:2 * n]
-        return np.where(use, z - (w + x[2 * n:3 * n]), 0.0)
+        return np.where(use, z - ((1 + x[3 * n:4 * n]) * w + x[2 * n:3 * n]), 0.0)
 
     def accel_terms(self, x, a):
         """pseudo_i - h_i for the thesis mounting (IMU i-1 on joint i): h_i = -s_i w_i^2,
@@ -137,7 +148,7 @@ class ReferenceEkf:
 
     def mag_innov(self, x, i, z, ref, previous):
         th = np.sum(x[:i + 1])
-        rel = th - x[3 * self.n + i] if previous else th
+        rel = th - x[4 * self.n + i] if previous else th  # the clone of theta_i
         return z - rot2(rel).T @ ref
 
     # ------------------------------------------------------------ one tick
@@ -156,7 +167,20 @@ class ReferenceEkf:
             z = np.array([R_imu[i][2] @ gyro[i] for i in range(n)])
             y = self.gyro_innov(self.x, z, g_ok)
             H = -self.jac(lambda xx: self.gyro_innov(xx, z, g_ok), self.x)
-            self.fuse(y, np.eye(n) * p["gyro_noise_rad_s"] ** 2, H, 0)
+            R = np.eye(n) * p["gyro_noise_rad_s"] ** 2
+            if s.get("adaptive_rate_noise", False):
+                # a gyro innovation beyond g sigma: raise qd_i's variance until it is within g sigma
+                g2 = p["rate_inflation_sigma"] ** 2
+                for i in range(n):
+                    if not g_ok[i]:
+                        continue
+                    s_ii = H[i] @ self.P @ H[i] + R[i, i]
+                    need = y[i] ** 2 / g2
+                    gain = 1 + self.x[3 * n + i]
+                    if need > s_ii:
+                        self.P[n + i, n + i] += (need - s_ii) / gain ** 2
+                        self.scale_hold_s = p["scale_hold_s"]
+            self.fuse(y, R, H, 0)
         if s["accel"] and a_ok.any():
             off = p.get("accel_offset_link_m_s2", [[0.0, 0.0]] * n)
             a = [(R_imu[i] @ accel[i])[:2] - np.asarray(off[i]) for i in range(n)]
@@ -219,8 +243,8 @@ class ReferenceEkf:
             self.ref[i] = (rot2(th) @ z, var)
             return
         self.ref[i] = (z.copy(), var)
-        J = np.eye(4 * n)
-        c = 3 * n + i
+        J = np.eye(5 * n)
+        c = 4 * n + i
         J[c] = 0
         J[c, :i + 1] = 1
         self.x = J @ self.x

@@ -66,8 +66,8 @@ const char* magModelName(MagModel m) {
 #define LF_SCALARS(X)                                                                         \
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
-  X(gyro_bias_rw_rad_s_sqrt_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
-  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s)
+  X(gyro_bias_rw_rad_s_sqrt_s) X(gyro_scale_rw_per_sqrt_s) X(sigma0_gyro_scale) X(scale_hold_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
 
@@ -110,6 +110,9 @@ nb::dict paramsToDict(const Params<N, S>& p) {
   s["mag_model"] = magModelName(p.sensors.mag_model);
   s["mag_source"] = p.sensors.mag_source == MagSource::kSingle ? "single" : "pair";
   s["estimate_gyro_bias"] = p.sensors.estimate_gyro_bias;
+  s["estimate_gyro_scale"] = p.sensors.estimate_gyro_scale;
+  s["adaptive_rate_noise"] = p.sensors.adaptive_rate_noise;
+  s["gyro_scale_base_link"] = p.sensors.gyro_scale_base_link;
   s["clamp_joint_limits"] = p.sensors.clamp_joint_limits;
   s["rest_zeroing"] = p.sensors.rest_zeroing;
   d["sensors"] = s;
@@ -170,6 +173,9 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
     if (s.contains("gyro")) p.sensors.gyro = nb::cast<bool>(s["gyro"]);
     if (s.contains("accel")) p.sensors.accel = nb::cast<bool>(s["accel"]);
     if (s.contains("estimate_gyro_bias")) p.sensors.estimate_gyro_bias = nb::cast<bool>(s["estimate_gyro_bias"]);
+    if (s.contains("estimate_gyro_scale")) p.sensors.estimate_gyro_scale = nb::cast<bool>(s["estimate_gyro_scale"]);
+    if (s.contains("adaptive_rate_noise")) p.sensors.adaptive_rate_noise = nb::cast<bool>(s["adaptive_rate_noise"]);
+    if (s.contains("gyro_scale_base_link")) p.sensors.gyro_scale_base_link = nb::cast<bool>(s["gyro_scale_base_link"]);
     if (s.contains("clamp_joint_limits")) p.sensors.clamp_joint_limits = nb::cast<bool>(s["clamp_joint_limits"]);
     if (s.contains("rest_zeroing")) p.sensors.rest_zeroing = nb::cast<bool>(s["rest_zeroing"]);
     if (s.contains("mag_model")) {
@@ -342,6 +348,7 @@ struct PyFilter {
     d["gated_gyro"] = c.gated[0];
     d["gated_accel"] = c.gated[1];
     d["gated_mag"] = c.gated[2];
+    d["rate_inflations"] = c.rate_inflations;
     return d;
   }
 };
@@ -523,6 +530,7 @@ NB_MODULE(_core, m) {
   bits["bad_dt"] = uint32_t(kStatusBadDt);
   bits["predict_failed"] = uint32_t(kStatusPredictFailed);
   bits["mag_ref_captured"] = uint32_t(kStatusMagRefCaptured);
+  bits["rate_inflated"] = uint32_t(kStatusRateInflated);
   bits["innovation_gated"] = uint32_t(kStatusInnovationGated);
   bits["rest_collecting"] = uint32_t(kStatusRestCollecting);
   bits["rest_zeroed"] = uint32_t(kStatusRestZeroed);

@@ -1,6 +1,6 @@
 """The C++ estimator core through the binding, against the numpy reference, on simulated data.
 
-Conventions: state [q, qd, b_g, phi] (N = 2), 1 kHz; the reference takes its Jacobians by
+Conventions: state [q, qd, b_g, k_g, phi] (N = 2), 1 kHz; the reference takes its Jacobians by
 central differences, the C++ core analytically. What this proves: the two agree step by step
 (every sensor set: conventional, DMF, proposed) through rest, release, impact and joint-stop
 hits; run_batch equals stepping; parameters round-trip and bad ones are refused with a message.
@@ -22,10 +22,13 @@ def run():
     return sled_run(2.1, "nonuniform", seed=3)
 
 
-@pytest.mark.parametrize("method", ["conventional", "dmf", "proposed"])
-def test_cpp_core_matches_numpy_reference_step_by_step(run, method):
+@pytest.mark.parametrize("method, extra", [("conventional", {}), ("dmf", {}), ("proposed", {}),
+                                           ("dmf", {"estimate_gyro_scale": True}),
+                                           ("proposed", {"estimate_gyro_scale": True}),
+                                           ("dmf", {"estimate_gyro_scale": True, "adaptive_rate_noise": True})])
+def test_cpp_core_matches_numpy_reference_step_by_step(run, method, extra):
     p = rig_params(run.rig, run.suite)
-    p["sensors"] = {**p["sensors"], **SENSOR_SETS[method]}
+    p["sensors"] = {**p["sensors"], **SENSOR_SETS[method], **extra}
     cpp = _core.PlanarEkf2(p)
     ref = ReferenceEkf(cpp.params)
     g, a, ma, mb, fl, dt = filter_inputs(run.raw)
@@ -36,7 +39,10 @@ def test_cpp_core_matches_numpy_reference_step_by_step(run, method):
         ref.step(g[k], a[k], ma[k], mb[k], fl[k], dt[k])
         worst_x = max(worst_x, float(np.max(np.abs(cpp.x - ref.x))))
         worst_p = max(worst_p, float(np.max(np.abs(cpp.P - ref.P) / (np.abs(ref.P).max() + 1e-300))))
-    assert worst_x < 1e-6, worst_x
+    # The reference's Jacobians are central differences (h = 1e-7): with the scale states the
+    # gyro row's scale column (= omega, up to ~10 rad/s) carries a little more of that error.
+    tol_x = 5e-6 if extra.get("estimate_gyro_scale") else 1e-6
+    assert worst_x < tol_x, worst_x
     assert worst_p < 1e-5, worst_p
 
 

@@ -59,6 +59,7 @@ template <int N>
 struct Truth {
   Eigen::Matrix<double, 2 * N, 1> z;  // [q; qd]
   Eigen::Matrix<double, N, 1> bias;   // gyro biases, rad/s
+  Eigen::Matrix<double, N, 1> scale = Eigen::Matrix<double, N, 1>::Zero();  // gyro scale errors
 };
 
 // Draws a standard normal vector and colours it with the Cholesky factor of cov.
@@ -115,7 +116,7 @@ Sample<N, double> makeSample(const Params<N, double>& p, const ChainCoefficients
                        kGravity + nz(p.accel_noise_m_s2));
     s.accel_m_s2[i] = p.imu[i].R_link_sensor.transpose() * a3;
     Eigen::Vector3d g3(nz(p.gyro_noise_rad_s), nz(p.gyro_noise_rad_s),
-                       om(i) + t.bias(i) + nz(p.gyro_noise_rad_s));
+                       (1.0 + t.scale(i)) * om(i) + t.bias(i) + nz(p.gyro_noise_rad_s));
     s.gyro_rad_s[i] = p.imu[i].R_link_sensor.transpose() * g3;
     s.flags[i] = kSampleGyro | kSampleAccel;
     if (o.mags) {

@@ -276,6 +276,98 @@ TEST_CASE("gyro biases are learned with the magnetometer as angle reference") {
   CHECK((b_hat - t.bias).cwiseAbs().maxCoeff() < 0.002);
 }
 
+TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal term") {
+  // GIVEN a spinning chain whose gyros read 2 % high and 1.5 % low, DMF without magnetometers
+  // WHEN the filter estimates scale states  THEN it finds them and the rates are unbiased;
+  // without the states the rate error carries the scale error.
+  SensorSet ss = dmfSensorSet();
+  ss.mag_model = MagModel::kNone;
+  ss.clamp_joint_limits = false;
+  double rate_err[2] = {0, 0};
+  ss.gyro_scale_base_link = true;  // the synthetic base does not accelerate
+  for (int with_scale = 0; with_scale < 2; ++with_scale) {
+    ss.estimate_gyro_scale = with_scale == 1;
+    auto p = testParams(ss);
+    for (auto& l : p.links) l.damping_N_m_s = 0.0;
+    ChainCoefficients<kN, double> cf;
+    cf.setup(p);
+    Ekf ekf;
+    ekf.setup(p);
+    std::mt19937 rng(9);
+    Truth<kN> t;
+    t.z << 0.3, 0.2, 8.0, -3.0;
+    t.bias.setZero();
+    t.scale << 0.02, -0.015;
+    Ekf::StateVec xm = ekf.x();
+    xm.head<4>() = t.z;
+    ekf.setMean(xm);
+    auto pq = p;
+    pq.torque_psd_N2m2s = 1e-6;
+    pq.gyro_bias_rw_rad_s_sqrt_s = 0;
+    double err2 = 0;
+    int n = 0;
+    for (int k = 0; k < 4000; ++k) {
+      truthStep<kN>(pq, cf, t, 1e-3, rng);
+      ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
+      if (k >= 2000) {
+        err2 += (ekf.x().segment<2>(L::kRate) - t.z.tail<2>()).squaredNorm();
+        ++n;
+      }
+    }
+    rate_err[with_scale] = std::sqrt(err2 / n);
+    if (with_scale) {
+      const Eigen::Vector2d k_hat = ekf.x().segment<2>(L::kGyroScale);
+      INFO("scale true " << t.scale.transpose() << " estimated " << k_hat.transpose());
+      CHECK((k_hat - t.scale).cwiseAbs().maxCoeff() < 0.002);
+      CHECK(std::sqrt(ekf.P()(L::gyroScale(0), L::gyroScale(0))) < 0.002);
+    }
+  }
+  INFO("rate RMSE without scale states " << rate_err[0] << ", with " << rate_err[1] << " rad/s");
+  CHECK(rate_err[1] < 0.3 * rate_err[0]);
+  // By default link 1's scale is not estimated (its DMF row sees the base's acceleration).
+  ss.gyro_scale_base_link = false;
+  Ekf ekf;
+  ekf.setup(testParams(ss));
+  CHECK(ekf.P()(L::gyroScale(0), L::gyroScale(0)) == 0.0);
+  CHECK(ekf.P()(L::gyroScale(1), L::gyroScale(1)) > 0.0);
+}
+
+TEST_CASE("adaptive rate noise: a gyro jump the model missed goes into the rates, not the scale") {
+  // GIVEN a filter at rest with scale states and a tight process model  WHEN the gyros suddenly
+  // read 4 rad/s (an impact the model cannot predict)  THEN with adaptive rate noise the rates
+  // follow within a few steps and the scale states stay near 0; without it the scale absorbs
+  // part of the jump.
+  SensorSet ss = dmfSensorSet();
+  ss.mag_model = MagModel::kNone;
+  ss.accel = false;
+  ss.estimate_gyro_scale = true;
+  ss.gyro_scale_base_link = true;
+  double k_abs[2] = {0, 0}, rate_err[2] = {0, 0};
+  std::uint32_t inflations = 0;
+  for (int arn = 0; arn < 2; ++arn) {
+    ss.adaptive_rate_noise = arn == 1;
+    auto p = testParams(ss);
+    p.torque_psd_N2m2s = 1e-6;
+    Ekf ekf;
+    ekf.setup(p);
+    Sample<kN, double> s{};
+    for (int i = 0; i < kN; ++i) s.flags[i] = kSampleGyro;
+    for (int k = 0; k < 100; ++k) ekf.step(s, 1e-3);
+    s.gyro_rad_s[0] << 0, 0, 4.0;  // link 1 (and so link 2) at 4 rad/s from now on
+    s.gyro_rad_s[1] << 0, 0, 4.0;
+    for (int k = 0; k < 5; ++k) ekf.step(s, 1e-3);
+    k_abs[arn] = ekf.x().segment<2>(L::kGyroScale).cwiseAbs().maxCoeff();
+    rate_err[arn] = std::abs(ekf.x()(L::rate(0)) - 4.0);
+    if (arn) inflations = ekf.counters().rate_inflations;
+  }
+  INFO("max |k| without / with: " << k_abs[0] << " / " << k_abs[1] << "; rate error " << rate_err[0] << " / "
+                                  << rate_err[1]);
+  CHECK(k_abs[1] < 0.005);
+  CHECK(k_abs[0] > 10 * k_abs[1]);
+  CHECK(rate_err[1] < 0.05);
+  CHECK(inflations >= 1);
+}
+
 TEST_CASE("joint clamping keeps angles inside configured limits and reports it") {
   auto p = sledRigParams<kN, double>();
   p.sensors = conventionalSensorSet();

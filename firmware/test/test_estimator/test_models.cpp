@@ -30,6 +30,7 @@ X<N> randomFullState(std::mt19937& rng) {
     x(StateLayout<N>::angle(i)) = ua(rng);
     x(StateLayout<N>::rate(i)) = ur(rng);
     x(StateLayout<N>::gyroBias(i)) = ub(rng);
+    x(StateLayout<N>::gyroScale(i)) = ub(rng);  // scale errors of a few percent
     x(StateLayout<N>::clone(i)) = ua(rng);
   }
   return x;
@@ -169,7 +170,7 @@ TEST_CASE("DMF model equals forward-kinematics accelerations (noise-free reading
       X<3> x = X<3>::Zero();
       x.head<6>() = tr.z;
       std::array<bool, 3> ok{true, true, true};
-      Measurement<double, 3, 12> m;
+      Measurement<double, 3, StateLayout<3>::kDim> m;
       REQUIRE(accelMeasurement<3, double>(p, cf, x, a, ok, m));
       worst = std::max(worst, m.y.cwiseAbs().maxCoeff());
     }
@@ -187,7 +188,7 @@ TEST_CASE("DMF pseudo-measurement noise is built from the raw accelerometer cova
   x(2) = -0.4;
   std::array<Eigen::Vector2d, 3> a{Eigen::Vector2d(1, 2), Eigen::Vector2d(3, 4), Eigen::Vector2d(5, 6)};
   std::array<bool, 3> ok{true, true, true};
-  Measurement<double, 3, 12> m;
+  Measurement<double, 3, StateLayout<3>::kDim> m;
   REQUIRE(accelMeasurement<3, double>(p, cf, x, a, ok, m));
   const double v = p.accel_noise_m_s2 * p.accel_noise_m_s2;
   CHECK(m.R(0, 0) == doctest::Approx(v));
@@ -212,7 +213,7 @@ TEST_CASE("DMF observes the rate magnitude only: H vanishes at zero rate") {
   X<2> x = X<2>::Zero();
   std::array<Eigen::Vector2d, 2> a{Eigen::Vector2d::Zero(), Eigen::Vector2d::Zero()};
   std::array<bool, 2> ok{true, true};
-  Measurement<double, 2, 8> m;
+  Measurement<double, 2, StateLayout<2>::kDim> m;
   REQUIRE(accelMeasurement<2, double>(p, cf, x, a, ok, m));
   CHECK(m.H.block<2, 2>(0, 2).norm() == doctest::Approx(0.0));
   // h is even in omega: +w and -w predict the same reading.

@@ -26,8 +26,8 @@ from ..sim.rig import RigSpec
 from ..sim.sensors import SensorSuite
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Smoothed [q, qd, b_g] means (T, 3N) and variances (T, 3N) from run_batch(store_smoother=True)."""
-    m = 3 * n
+    """Smoothed [q, qd, b_g, k_g] means (T, 4N) and variances (T, 4N) from run_batch(store_smoother=True)."""
+    m = 4 * n
     x, P = out["x"][:, :m], out["P"][:, :m, :m]
     xp, Pp, Phi = out["x_prior"][:, :m], out["P_prior"][:, :m, :m], out["Phi"]
     T = len(x)

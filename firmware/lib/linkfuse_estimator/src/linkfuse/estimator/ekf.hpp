@@ -40,6 +40,7 @@ enum StatusBits : std::uint32_t {
   kStatusInnovationGated = 1u << 13, // an update was rejected by the innovation gate
   kStatusRestCollecting = 1u << 14,  // rest phase: averaging the sensors (no accelerometer update)
   kStatusRestZeroed = 1u << 15,      // rest phase ended this step: biases, offsets, pose set
+  kStatusRateInflated = 1u << 16,    // adaptive rate noise raised a rate variance (not in STATE's 16 bits)
 };
 
 // What the rest phase estimated (reported once it is done).
@@ -69,6 +70,7 @@ struct Counters {
   std::uint32_t clamps = 0;
   std::uint32_t bad_dt = 0;
   std::uint32_t gated[3] = {0, 0, 0};  // innovation-gate rejections: gyro, accel, mag
+  std::uint32_t rate_inflations = 0;   // adaptive rate noise: rows inflated
 };
 
 enum class UpdateKind : unsigned char { kGyro = 0, kAccel, kMag, kCount };
@@ -124,6 +126,7 @@ class PlanarEkf {
   // covariance diag(sigma0^2); clones and magnetometer references invalid.
   void reset(bool keep_bias = false) {
     StateVec bias_keep = x_;
+    scale_hold_s_ = S(0);
     x_.setZero();
     P_.setZero();
     for (int i = 0; i < N; ++i) {
@@ -134,6 +137,11 @@ class PlanarEkf {
         P_(Layout::gyroBias(i), Layout::gyroBias(i)) = sq(params_.sigma0_gyro_bias_rad_s);
         if (keep_bias && std::isfinite(bias_keep(Layout::gyroBias(i))))
           x_(Layout::gyroBias(i)) = bias_keep(Layout::gyroBias(i));
+      }
+      if (scaleEstimated(i)) {
+        P_(Layout::gyroScale(i), Layout::gyroScale(i)) = sq(params_.sigma0_gyro_scale);
+        if (keep_bias && std::isfinite(bias_keep(Layout::gyroScale(i))))
+          x_(Layout::gyroScale(i)) = bias_keep(Layout::gyroScale(i));
       }
       mag_ref_[i] = MagReference<N, S>{};
     }
@@ -179,7 +187,7 @@ class PlanarEkf {
   bool predictedThisStep() const { return predicted_; }
 
   // Process model: RK4 of the free chain dynamics, P = Phi P Phi^T + Q on [q; qd], cross terms
-  // with biases and clones propagated, bias random walk. Q: discreteProcessNoise().
+  // with biases, scales and clones propagated, bias and scale random walks. Q: discreteProcessNoise().
   void predict(S dt_s) {
     if (!std::isfinite(dt_s) || !(dt_s > S(0)) || dt_s > S(1)) {
       status_ |= kStatusBadDt;
@@ -196,6 +204,7 @@ class PlanarEkf {
     }
     x_.template head<D2>() = rk4_.z;
     predicted_ = true;
+    scale_hold_s_ = scale_hold_s_ > dt_s ? scale_hold_s_ - dt_s : S(0);
     const Mat<S, D2, D2> pdd = P_.template topLeftCorner<D2, D2>();
     P_.template topLeftCorner<D2, D2>() =
         rk4_.Phi * pdd * rk4_.Phi.transpose() +
@@ -207,6 +216,9 @@ class PlanarEkf {
     if (params_.sensors.estimate_gyro_bias)
       for (int i = 0; i < N; ++i)
         P_(Layout::gyroBias(i), Layout::gyroBias(i)) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
+    for (int i = 0; i < N; ++i)
+      if (scaleEstimated(i))
+        P_(Layout::gyroScale(i), Layout::gyroScale(i)) += sq(params_.gyro_scale_rw_per_sqrt_s) * dt_s;
     clampJoints();
     checkHealth();
   }
@@ -228,6 +240,7 @@ class PlanarEkf {
     }
     if (ss.gyro && any(gyro_ok)) {
       gyroMeasurement<N, S>(params_, x_, gyro_z, gyro_ok, meas_n_);
+      if (ss.adaptive_rate_noise) inflateRatesFor(meas_n_);
       if (fuse<N>(meas_n_, UpdateKind::kGyro)) status_ |= kStatusGyroUsed;
     }
     if (ss.accel && any(accel_ok) && !collecting) {
@@ -264,6 +277,7 @@ class PlanarEkf {
       int& run = gate_run_[int(kind)];
       if (outlier && run < params_.gate_max_consecutive) {
         ++run;
+        scale_hold_s_ = params_.scale_hold_s;
         status_ |= kStatusInnovationGated;
         ++counters_.gated[int(kind)];
         return false;
@@ -272,6 +286,8 @@ class PlanarEkf {
     }
     Mat<S, M, kDim> kt = pht.transpose();  // K^T = S^{-1} H P
     choleskySolveInPlace<S, M, kDim>(l, kt);
+    if (scale_hold_s_ > S(0))  // scale states held: zero gain (the Joseph form below holds for any K)
+      for (int i = 0; i < N; ++i) kt.col(Layout::gyroScale(i)).setZero();
     Mat<S, M, 1> siy = m.y;
     choleskySolveInPlace<S, M, 1>(l, siy);
     nis_[int(kind)] += m.y.dot(siy.col(0));  // y^T S^{-1} y, summed over this step's updates
@@ -290,6 +306,27 @@ class PlanarEkf {
     clampJoints();
     checkHealth();
     return true;
+  }
+
+  // Adaptive rate noise (SensorSet::adaptive_rate_noise): row i of the gyro update measures
+  // (1 + k_i) sum_{j<=i} qd_j; if y_i^2 > g^2 S_ii, qd_i's variance grows by
+  // (y_i^2 / g^2 - S_ii) / (1 + k_i)^2, which makes S_ii = y_i^2 / g^2. Rows in order, S
+  // recomputed after each (row i sees the inflation of the rows before it). Counted.
+  void inflateRatesFor(const Measurement<S, N, kDim>& m) {
+    const S g2 = sq(params_.rate_inflation_sigma);
+    if (!(g2 > S(0))) return;
+    for (int i = 0; i < N; ++i) {
+      if (m.H.row(i).isZero(S(0))) continue;
+      const S s_ii = (m.H.row(i) * P_ * m.H.row(i).transpose())(0, 0) + m.R(i, i);
+      const S need = sq(m.y(i)) / g2;
+      if (!(need > s_ii) || !std::isfinite(need)) continue;
+      const S gain = m.H(i, Layout::rate(i));
+      if (!(std::abs(gain) > S(0.5))) continue;
+      P_(Layout::rate(i), Layout::rate(i)) += (need - s_ii) / sq(gain);
+      scale_hold_s_ = params_.scale_hold_s;
+      ++counters_.rate_inflations;
+      status_ |= kStatusRateInflated;
+    }
   }
 
   const RestEstimate<N, S>& restEstimate() const { return rest_; }
@@ -315,6 +352,10 @@ class PlanarEkf {
 
  private:
   static S sq(S v) { return v * v; }
+  S scale_hold_s_ = S(0);  // time left in which the scale states are held
+  bool scaleEstimated(int i) const {
+    return params_.sensors.estimate_gyro_scale && (i > 0 || params_.sensors.gyro_scale_base_link);
+  }
   template <int M>
   static int countRows(const Measurement<S, M, kDim>& m) {
     int n = 0;

@@ -42,7 +42,8 @@ struct Measurement {
 };
 
 // ---------------------------------------------------------------- gyroscope
-// z_i = omega_i + b_i + v,  H = [0 | 1 .. 1 (j <= i) 0 .. | e_i | 0].
+// z_i = (1 + k_i) omega_i + b_i + v,
+// H = [0 | (1 + k_i) .. (1 + k_i) (j <= i) 0 .. | e_i | omega_i e_i | 0].
 // `use` selects the rows that take part; the others get y = 0, H = 0 and a decoupled R, which
 // makes the shared update ignore them exactly.
 template <int N, typename S>
@@ -59,9 +60,11 @@ inline void gyroMeasurement(const Params<N, S>& p, const Vec<S, StateLayout<N>::
     omega += x(L::rate(i));
     m.R(i, i) = var;
     if (!use[i]) continue;
-    for (int j = 0; j <= i; ++j) m.H(i, L::rate(j)) = S(1);
+    const S gain = S(1) + x(L::gyroScale(i));
+    for (int j = 0; j <= i; ++j) m.H(i, L::rate(j)) = gain;
     m.H(i, L::gyroBias(i)) = S(1);
-    m.y(i) = z_link_rad_s(i) - (omega + x(L::gyroBias(i)));
+    m.H(i, L::gyroScale(i)) = omega;
+    m.y(i) = z_link_rad_s(i) - (gain * omega + x(L::gyroBias(i)));
   }
 }
 

@@ -51,6 +51,17 @@ struct SensorSet {
   MagModel mag_model = MagModel::kPreviousStep;
   MagSource mag_source = MagSource::kCoupledPair;
   bool estimate_gyro_bias = true;
+  // Gyro scale-factor states (k_g): observable through the accelerometers' centripetal term
+  // (DMF sees omega^2, the gyro (1 + k) omega), not at rest.
+  bool estimate_gyro_scale = false;
+  // Link 1's DMF row sees the base's own acceleration (the others difference it away): after an
+  // impact the sled's rebound would be learned as link 1's scale error. Off: k_g1 stays at 0.
+  bool gyro_scale_base_link = false;
+  // Adaptive rate noise: a gyro innovation beyond rate_inflation_sigma standard deviations means
+  // the process model missed something (the stopper impact, a joint-stop hit); the rate variance
+  // is raised until the innovation is within that bound, so the jump goes into the rates and not
+  // into the scale or bias states (which a linearisation around the wrong rate would blame).
+  bool adaptive_rate_noise = false;
   bool clamp_joint_limits = true;
   // Rest-phase zeroing: before the first motion the rig rests on its stops; the filter averages
   // every sensor there, then (at the first motion) sets the gyro biases, the accelerometers'
@@ -91,11 +102,18 @@ struct Params {
   // torque noise w (continuous, white) must cover them. PSD in (N m)^2 s per joint.
   S torque_psd_N2m2s = S(2e-3);
   S gyro_bias_rw_rad_s_sqrt_s = S(1e-4);  // bias random walk
+  S gyro_scale_rw_per_sqrt_s = S(1e-5);   // scale-factor random walk (temperature drift)
 
   // Prior / reset covariance.
   S sigma0_angle_rad = S(5.0 * M_PI / 180.0);
   S sigma0_rate_rad_s = S(0.05);
   S sigma0_gyro_bias_rad_s = S(1.0 * M_PI / 180.0);  // BNO055 zero-rate offset is +-1 deg/s
+  // BNO055 (BMG160 core) sensitivity tolerance +-1 % typ. (datasheet Table 3-5), as 1 sigma.
+  S sigma0_gyro_scale = S(0.01);
+  // After a model-error event (a rate inflation or an innovation-gate rejection: an impact or a
+  // joint-stop hit) the scale states are held for this long (Schmidt: their gain is zero, the
+  // covariance stays consistent), so impact transients are not learned as scale errors.
+  S scale_hold_s = S(0.3);
 
   // Magnetic disturbance gating: relative deviation of |z| from the reference norm.
   S mag_norm_tolerance = S(0.15);
@@ -109,6 +127,7 @@ struct Params {
   // it is the process model that is wrong, and the gyro is what must correct it. After
   // gate_max_consecutive rejections in a row of one kind the next update is let through, so a
   // diverged filter cannot lock itself out.
+  S rate_inflation_sigma = S(3);
   S gate_sigma_gyro = S(0);
   S gate_sigma_accel = S(5);
   S gate_sigma_mag = S(5);
