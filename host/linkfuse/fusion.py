@@ -26,6 +26,9 @@ from .sim.sensors import FLAG, RawRecording, SensorSuite, apply_calibration
 METHODS = ("conventional", "dmf", "proposed", "vqf")
 # Beyond the thesis (issue #8), first step: the same filters with rest-phase zeroing.
 REST_METHODS = ("conventional+rest", "dmf+rest", "proposed+rest", "control:gyro+accel+rest")
+# The ablation beyond the thesis (issue #8): controls, then one addition at a time and together.
+ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+scale", "proposed+rest+arn+scale",
+                    "control:gyro+accel+rest+arn")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
 
@@ -68,6 +71,7 @@ for _m in ("conventional", "dmf", "proposed"):
     SENSOR_SETS[f"{_m}+rest"] = dict(SENSOR_SETS[_m], rest_zeroing=True)
 # Control: no magnetometer at all, so a gain can be attributed to the sensor that earned it.
 SENSOR_SETS["control:gyro+accel+rest"] = dict(SENSOR_SETS["dmf"], mag_model="none", rest_zeroing=True)
+SENSOR_SETS["control:gyro+rest"] = dict(SENSOR_SETS["conventional"], mag_model="none", rest_zeroing=True)
 # Beyond the thesis (issue #8), on top of rest zeroing: adaptive rate noise (the model missed an
 # impact: the gyro innovation goes into the rates) and gyro scale-factor states (which need it).
 for _m in ("dmf", "proposed", "control:gyro+accel"):

@@ -22,19 +22,25 @@ from pathlib import Path
 import numpy as np
 
 from ..fusion import METHODS as THESIS_METHODS
-from ..fusion import REST_METHODS, joint_rmse_deg, run_method, tune
+from ..fusion import ABLATION_METHODS, REST_METHODS, joint_rmse_deg, run_method, tune
 
-METHODS = THESIS_METHODS + REST_METHODS
+METHODS = THESIS_METHODS + REST_METHODS + ABLATION_METHODS
 from ..sim.scenario import THESIS_SPEEDS, sled_run
 
 LABEL = {"conventional": "conventional (gyro + mag, initial ref.)", "dmf": "DMF (+ centripetal accel.)",
          "proposed": "DMF + coupled pair + previous-step ref.", "vqf": "VQF per link (9D)",
          "conventional+rest": "conventional + rest-phase zeroing", "dmf+rest": "DMF + rest-phase zeroing",
          "proposed+rest": "proposed + rest-phase zeroing",
-         "control:gyro+accel+rest": "control: gyro + DMF + rest zeroing, no magnetometer"}
+         "control:gyro+accel+rest": "control: gyro + DMF + rest zeroing, no magnetometer",
+         "control:gyro+rest": "control: gyro only + rest zeroing",
+         "proposed+rest+arn": "proposed + rest + adaptive rate noise",
+         "proposed+rest+scale": "proposed + rest + gyro scale states",
+         "proposed+rest+arn+scale": "proposed + rest + adaptive rate noise + gyro scale states",
+         "control:gyro+accel+rest+arn": "control: gyro + DMF + rest + adaptive rate noise, no magnetometer"}
 COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple",
          "conventional+rest": "darkgreen", "dmf+rest": "saddlebrown", "proposed+rest": "darkred",
-         "control:gyro+accel+rest": "0.4"}
+         "control:gyro+accel+rest": "0.4", "control:gyro+rest": "0.7", "proposed+rest+arn": "tab:blue",
+         "proposed+rest+scale": "tab:cyan", "proposed+rest+arn+scale": "navy", "control:gyro+accel+rest+arn": "0.55"}
 TUNING_SEEDS = (1000, 1001)
 
 
@@ -42,7 +48,8 @@ def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", "nonuniform")) -> dict:
+def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", "nonuniform"),
+        long_s: float = 20.0) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     _progress(f"tuning each method on its own grid (1.83 m/s, both fields, seeds {TUNING_SEEDS})")
@@ -75,11 +82,15 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
                     if seed == 0 and ((fld == "uniform" and v == 2.1) or (fld == "nonuniform" and v == 1.43)):
                         keep_runs.setdefault((fld, v), (r, {}))[1][m] = res
     summary = _summarise(rows, speeds, fields)
+    long_rows = _long_runs(long_s, fields, tuned) if long_s > 0 else []
     _write(out_dir, rows, summary, tuned, speeds, fields)
     _figures(out_dir, summary, keep_runs, speeds, fields)
     ekf_us = statistics.median(cost_ekf) * 1e6
     vqf_us = statistics.median(cost_vqf) * 1e6
     text = _table_text(summary, speeds, fields)
+    if long_rows:
+        text += "\n" + _long_text(long_rows, long_s, fields)
+        _write_long(out_dir, long_rows, long_s, fields)
     text += (f"\nper link-sample cost, measured in this process (median over runs): our batch filter "
              f"(proposed, C++ via binding) {ekf_us:.3f} us, VQF batch {vqf_us:.3f} us, ratio ours/VQF "
              f"{ekf_us / vqf_us:.2f}\n")
@@ -87,6 +98,56 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
     (out_dir / "summary.txt").write_text(text)
     print(text)
     return summary
+
+
+def _long_runs(long_s: float, fields, tuned) -> list[dict]:
+    """One long run per field: the 1.83 m/s sled run followed by long_s seconds of free swing
+    (it decays; gyro drift accumulates, which is where a magnetometer has to earn its keep)."""
+    from ..sim.rig import RigSpec
+
+    out = []
+    for fld in fields:
+        _progress(f"long run: {fld}, 1.83 m/s, {long_s:g} s after the impact")
+        r = sled_run(1.83, fld, seed=0, rig=RigSpec(after_impact_s=long_s))
+        for m in METHODS:
+            res = run_method(m, r.raw, r.rig, r.suite, tuned[m])
+            e = joint_rmse_deg(res, r.raw, r.truth.t_release)
+            late = joint_rmse_deg(res, r.raw, r.truth.t_impact + long_s - 5.0)
+            out.append(dict(method=m, field=fld, rmse_q1_deg=e[0], rmse_q2_deg=e[1], last5s_q1_deg=late[0],
+                            last5s_q2_deg=late[1]))
+    return out
+
+
+def _long_text(long_rows, long_s, fields) -> str:
+    lines = [f"long run ({long_s:g} s after a 1.83 m/s impact, seed 0): RMSE q1 / q2 over the motion window, "
+             "and over the last 5 s, deg", f"{'method':<34}" + "".join(f"{f:>34}" for f in fields)]
+    for m in METHODS:
+        cells = []
+        for fld in fields:
+            r = next(x for x in long_rows if x["method"] == m and x["field"] == fld)
+            cells.append(f"{r['rmse_q1_deg']:5.2f} /{r['rmse_q2_deg']:5.2f} (last 5 s {r['last5s_q1_deg']:4.2f} /"
+                         f"{r['last5s_q2_deg']:5.2f})")
+        lines.append(f"{m:<34}" + "".join(f"{c:>34}" for c in cells))
+    return "\n".join(lines) + "\n"
+
+
+def _write_long(out_dir, long_rows, long_s, fields) -> None:
+    with open(out_dir / "long_runs.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(long_rows[0]))
+        w.writeheader()
+        w.writerows(long_rows)
+    md = ["", f"## Long run: {long_s:g} s of swing after a 1.83 m/s impact (seed 0)", "",
+          "| method | " + " | ".join(f"{f}: all / last 5 s (q1, q2)" for f in fields) + " |",
+          "|---|" + "---:|" * len(fields)]
+    for m in METHODS:
+        cells = []
+        for fld in fields:
+            r = next(x for x in long_rows if x["method"] == m and x["field"] == fld)
+            cells.append(f"{r['rmse_q1_deg']:.2f} / {r['rmse_q2_deg']:.2f}; {r['last5s_q1_deg']:.2f} / "
+                         f"{r['last5s_q2_deg']:.2f}")
+        md.append(f"| {LABEL[m]} | " + " | ".join(cells) + " |")
+    with open(out_dir / "table.md", "a") as f:
+        f.write("\n".join(md) + "\n")
 
 
 def _summarise(rows, speeds, fields):
