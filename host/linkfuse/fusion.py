@@ -31,6 +31,18 @@ ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+sca
                     "control:gyro+accel+rest+arn")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
+_SCALE_FILTERS = {2: _core.PlanarEkf2Scale}  # compiled with the gyro scale states (5N)
+
+
+def make_filter(p: dict):
+    """The C++ filter for these parameters: the build with gyro scale states when they are
+    switched on (estimate_gyro_scale), else the 4N-state one."""
+    n = len(p["links"])
+    if p.get("sensors", {}).get("estimate_gyro_scale"):
+        if n not in _SCALE_FILTERS:
+            raise ValueError(f"gyro scale states are built for {sorted(_SCALE_FILTERS)} links, not {n}")
+        return _SCALE_FILTERS[n](p)
+    return _FILTERS[n](p)
 
 
 def rz(a: float) -> list[list[float]]:
@@ -128,7 +140,7 @@ def run_ekf(raw: RawRecording, rig: RigSpec, suite: SensorSuite, method: str, tu
     for k, v in (tuning or {}).items():
         p[k] = v
     n = len(rig.links)
-    f = _FILTERS[n](p)
+    f = make_filter(p)
     inputs = filter_inputs(raw)
     t0 = time.perf_counter()
     out = f.run_batch(*inputs, store_covariance=store_covariance)

@@ -36,16 +36,19 @@ class ReferenceEkf:
         s = p["sensors"]
         self.bias = s["estimate_gyro_bias"]
         self.scale = s.get("estimate_gyro_scale", False)
-        self.x = np.zeros(5 * n)  # [q | qd | b_g | k_g | clones]
+        self.dim = 5 * n if self.scale else 4 * n  # [q | qd | b_g | (k_g) | clones]
+        self.clone0 = self.dim - n
+        self.x = np.zeros(self.dim)
         self.x[:n] = [l["q0_rad"] for l in L]
-        d = np.zeros(5 * n)
+        d = np.zeros(self.dim)
         d[:n] = p["sigma0_angle_rad"] ** 2
         d[n:2 * n] = p["sigma0_rate_rad_s"] ** 2
         if self.bias:
             d[2 * n:3 * n] = p["sigma0_gyro_bias_rad_s"] ** 2
         self.scale_links = np.array([self.scale and (i > 0 or s.get("gyro_scale_base_link", False))
                                      for i in range(n)], dtype=float)
-        d[3 * n:4 * n] = self.scale_links * p["sigma0_gyro_scale"] ** 2
+        if self.scale:
+            d[3 * n:4 * n] = self.scale_links * p["sigma0_gyro_scale"] ** 2
         self.P = np.diag(d)
         self.scale_hold_s = 0.0  # scale states held (zero gain) after a model-error event
         self.ref = [None] * n  # magnetometer reference (vector, variance)
@@ -82,7 +85,7 @@ class ReferenceEkf:
         Minv = np.linalg.inv(self.mass(z[:n]))
         W = p["torque_psd_N2m2s"] * Minv @ Minv.T
         Q = np.block([[dt ** 3 / 3 * W, dt ** 2 / 2 * W], [dt ** 2 / 2 * W, dt * W]])
-        F = np.eye(5 * n)
+        F = np.eye(self.dim)
         F[:2 * n, :2 * n] = Phi
         self.x[:2 * n] = self.rk4(z, dt)
         self.scale_hold_s = max(0.0, self.scale_hold_s - dt)
@@ -90,7 +93,8 @@ class ReferenceEkf:
         self.P[:2 * n, :2 * n] += Q
         if self.bias:
             self.P[2 * n:3 * n, 2 * n:3 * n] += np.eye(n) * p["gyro_bias_rw_rad_s_sqrt_s"] ** 2 * dt
-        self.P[3 * n:4 * n, 3 * n:4 * n] += np.diag(self.scale_links) * p["gyro_scale_rw_per_sqrt_s"] ** 2 * dt
+        if self.scale:
+            self.P[3 * n:4 * n, 3 * n:4 * n] += np.diag(self.scale_links) * p["gyro_scale_rw_per_sqrt_s"] ** 2 * dt
         self.clamp()
 
     def clamp(self):
@@ -111,7 +115,7 @@ class ReferenceEkf:
                 return False
             self.gate_run[kind] = 0
         K = self.P @ H.T @ np.linalg.inv(S)
-        if self.scale_hold_s > 0:
+        if self.scale and self.scale_hold_s > 0:
             n = self.n
             K[3 * n:4 * n] = 0  # Schmidt: the scale states are held; Joseph below is valid for any K
         self.x = self.x + K @ y
@@ -130,7 +134,8 @@ class ReferenceEkf:
     def gyro_innov(self, x, z, use):
         n = self.n
         w = self.T @ x[n:2 * n]
-        return np.where(use, z - ((1 + x[3 * n:4 * n]) * w + x[2 * n:3 * n]), 0.0)
+        k = x[3 * n:4 * n] if self.scale else 0.0
+        return np.where(use, z - ((1 + k) * w + x[2 * n:3 * n]), 0.0)
 
     def accel_terms(self, x, a):
         """pseudo_i - h_i for the thesis mounting (IMU i-1 on joint i): h_i = -s_i w_i^2,
@@ -148,7 +153,7 @@ class ReferenceEkf:
 
     def mag_innov(self, x, i, z, ref, previous):
         th = np.sum(x[:i + 1])
-        rel = th - x[4 * self.n + i] if previous else th  # the clone of theta_i
+        rel = th - x[self.clone0 + i] if previous else th  # the clone of theta_i
         return z - rot2(rel).T @ ref
 
     # ------------------------------------------------------------ one tick
@@ -176,7 +181,7 @@ class ReferenceEkf:
                         continue
                     s_ii = H[i] @ self.P @ H[i] + R[i, i]
                     need = y[i] ** 2 / g2
-                    gain = 1 + self.x[3 * n + i]
+                    gain = 1 + (self.x[3 * n + i] if self.scale else 0.0)
                     if need > s_ii:
                         self.P[n + i, n + i] += (need - s_ii) / gain ** 2
                         self.scale_hold_s = p["scale_hold_s"]
@@ -243,8 +248,8 @@ class ReferenceEkf:
             self.ref[i] = (rot2(th) @ z, var)
             return
         self.ref[i] = (z.copy(), var)
-        J = np.eye(5 * n)
-        c = 4 * n + i
+        J = np.eye(self.dim)
+        c = self.clone0 + i
         J[c] = 0
         J[c, :i + 1] = 1
         self.x = J @ self.x

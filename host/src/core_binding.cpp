@@ -194,9 +194,9 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
   return p;
 }
 
-template <int N, typename S>
+template <int N, typename S, bool kScale = false>
 struct PyFilter {
-  using F = PlanarEkf<N, S>;
+  using F = PlanarEkf<N, S, kScale>;
   static constexpr int D = F::kDim;
   F ekf;
 
@@ -353,9 +353,9 @@ struct PyFilter {
   }
 };
 
-template <int N, typename S>
+template <int N, typename S, bool kScale = false>
 void bindFilter(nb::module_& m, const char* name) {
-  using PF = PyFilter<N, S>;
+  using PF = PyFilter<N, S, kScale>;
   nb::class_<PF>(m, name)
       .def(nb::init<const nb::dict&>(), nb::arg("params"))
       .def_prop_ro_static("n_links", [](nb::handle) { return N; })
@@ -503,6 +503,7 @@ NB_MODULE(_core, m) {
   bindFilter<5, double>(m, "PlanarEkf5");
   bindFilter<6, double>(m, "PlanarEkf6");
   bindFilter<2, float>(m, "PlanarEkf2f");
+  bindFilter<2, double, true>(m, "PlanarEkf2Scale");  // with the gyro scale-factor states (5N)
   m.def("parse_candump", &parseCandump, nb::arg("text"),
         "Parses candump .log text; returns t, id, length, fd, error, data (n, 64) and bad_lines.");
   m.def("default_params", [](int n) -> nb::dict {

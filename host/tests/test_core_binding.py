@@ -1,6 +1,6 @@
 """The C++ estimator core through the binding, against the numpy reference, on simulated data.
 
-Conventions: state [q, qd, b_g, k_g, phi] (N = 2), 1 kHz; the reference takes its Jacobians by
+Conventions: state [q, qd, b_g, phi] (N = 2), or [q, qd, b_g, k_g, phi] in the build with scale states, 1 kHz; the reference takes its Jacobians by
 central differences, the C++ core analytically. What this proves: the two agree step by step
 (every sensor set: conventional, DMF, proposed) through rest, release, impact and joint-stop
 hits; run_batch equals stepping; parameters round-trip and bad ones are refused with a message.
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from linkfuse import _core
-from linkfuse.fusion import SENSOR_SETS, filter_inputs, rig_params
+from linkfuse.fusion import SENSOR_SETS, filter_inputs, make_filter, rig_params
 from linkfuse.reference import ReferenceEkf
 from linkfuse.sim.scenario import sled_run
 
@@ -29,8 +29,9 @@ def run():
 def test_cpp_core_matches_numpy_reference_step_by_step(run, method, extra):
     p = rig_params(run.rig, run.suite)
     p["sensors"] = {**p["sensors"], **SENSOR_SETS[method], **extra}
-    cpp = _core.PlanarEkf2(p)
+    cpp = make_filter(p)
     ref = ReferenceEkf(cpp.params)
+    assert cpp.dim == (10 if extra.get("estimate_gyro_scale") else 8)
     g, a, ma, mb, fl, dt = filter_inputs(run.raw)
     worst_x, worst_p = 0.0, 0.0
     steps = range(0, 1400)  # rest, release, pull, impact and the first stop hits

@@ -23,6 +23,8 @@ namespace {
 constexpr int kN = 2;
 using Ekf = PlanarEkf<kN, double>;
 using L = StateLayout<kN>;
+using EkfS = PlanarEkf<kN, double, true>;  // with the gyro scale states
+using LS = StateLayout<kN, true>;
 
 Params<kN, double> testParams(SensorSet ss) {
   auto p = sledRigParams<kN, double>();
@@ -291,14 +293,14 @@ TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal t
     for (auto& l : p.links) l.damping_N_m_s = 0.0;
     ChainCoefficients<kN, double> cf;
     cf.setup(p);
-    Ekf ekf;
+    EkfS ekf;
     ekf.setup(p);
     std::mt19937 rng(9);
     Truth<kN> t;
     t.z << 0.3, 0.2, 8.0, -3.0;
     t.bias.setZero();
     t.scale << 0.02, -0.015;
-    Ekf::StateVec xm = ekf.x();
+    EkfS::StateVec xm = ekf.x();
     xm.head<4>() = t.z;
     ekf.setMean(xm);
     auto pq = p;
@@ -310,26 +312,26 @@ TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal t
       truthStep<kN>(pq, cf, t, 1e-3, rng);
       ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
       if (k >= 2000) {
-        err2 += (ekf.x().segment<2>(L::kRate) - t.z.tail<2>()).squaredNorm();
+        err2 += (ekf.x().segment<2>(LS::kRate) - t.z.tail<2>()).squaredNorm();
         ++n;
       }
     }
     rate_err[with_scale] = std::sqrt(err2 / n);
     if (with_scale) {
-      const Eigen::Vector2d k_hat = ekf.x().segment<2>(L::kGyroScale);
+      const Eigen::Vector2d k_hat = ekf.x().segment<2>(LS::kGyroScale);
       INFO("scale true " << t.scale.transpose() << " estimated " << k_hat.transpose());
       CHECK((k_hat - t.scale).cwiseAbs().maxCoeff() < 0.002);
-      CHECK(std::sqrt(ekf.P()(L::gyroScale(0), L::gyroScale(0))) < 0.002);
+      CHECK(std::sqrt(ekf.P()(LS::gyroScale(0), LS::gyroScale(0))) < 0.002);
     }
   }
   INFO("rate RMSE without scale states " << rate_err[0] << ", with " << rate_err[1] << " rad/s");
   CHECK(rate_err[1] < 0.3 * rate_err[0]);
   // By default link 1's scale is not estimated (its DMF row sees the base's acceleration).
   ss.gyro_scale_base_link = false;
-  Ekf ekf;
+  EkfS ekf;
   ekf.setup(testParams(ss));
-  CHECK(ekf.P()(L::gyroScale(0), L::gyroScale(0)) == 0.0);
-  CHECK(ekf.P()(L::gyroScale(1), L::gyroScale(1)) > 0.0);
+  CHECK(ekf.P()(LS::gyroScale(0), LS::gyroScale(0)) == 0.0);
+  CHECK(ekf.P()(LS::gyroScale(1), LS::gyroScale(1)) > 0.0);
 }
 
 TEST_CASE("adaptive rate noise: a gyro jump the model missed goes into the rates, not the scale") {
@@ -348,7 +350,7 @@ TEST_CASE("adaptive rate noise: a gyro jump the model missed goes into the rates
     ss.adaptive_rate_noise = arn == 1;
     auto p = testParams(ss);
     p.torque_psd_N2m2s = 1e-6;
-    Ekf ekf;
+    EkfS ekf;
     ekf.setup(p);
     Sample<kN, double> s{};
     for (int i = 0; i < kN; ++i) s.flags[i] = kSampleGyro;
@@ -356,8 +358,8 @@ TEST_CASE("adaptive rate noise: a gyro jump the model missed goes into the rates
     s.gyro_rad_s[0] << 0, 0, 4.0;  // link 1 (and so link 2) at 4 rad/s from now on
     s.gyro_rad_s[1] << 0, 0, 4.0;
     for (int k = 0; k < 5; ++k) ekf.step(s, 1e-3);
-    k_abs[arn] = ekf.x().segment<2>(L::kGyroScale).cwiseAbs().maxCoeff();
-    rate_err[arn] = std::abs(ekf.x()(L::rate(0)) - 4.0);
+    k_abs[arn] = ekf.x().segment<2>(LS::kGyroScale).cwiseAbs().maxCoeff();
+    rate_err[arn] = std::abs(ekf.x()(LS::rate(0)) - 4.0);
     if (arn) inflations = ekf.counters().rate_inflations;
   }
   INFO("max |k| without / with: " << k_abs[0] << " / " << k_abs[1] << "; rate error " << rate_err[0] << " / "

@@ -19,19 +19,20 @@ using namespace linkfuse::test;
 
 namespace {
 
-template <int N>
-using X = Eigen::Matrix<double, StateLayout<N>::kDim, 1>;
+template <int N, bool kScale = false>
+using X = Eigen::Matrix<double, StateLayout<N, kScale>::kDim, 1>;
 
-template <int N>
-X<N> randomFullState(std::mt19937& rng) {
+template <int N, bool kScale = false>
+X<N, kScale> randomFullState(std::mt19937& rng) {
+  using L = StateLayout<N, kScale>;
   std::uniform_real_distribution<double> ua(-3, 3), ur(-12, 12), ub(-0.05, 0.05);
-  X<N> x;
+  X<N, kScale> x;
   for (int i = 0; i < N; ++i) {
-    x(StateLayout<N>::angle(i)) = ua(rng);
-    x(StateLayout<N>::rate(i)) = ur(rng);
-    x(StateLayout<N>::gyroBias(i)) = ub(rng);
-    x(StateLayout<N>::gyroScale(i)) = ub(rng);  // scale errors of a few percent
-    x(StateLayout<N>::clone(i)) = ua(rng);
+    x(L::angle(i)) = ua(rng);
+    x(L::rate(i)) = ur(rng);
+    x(L::gyroBias(i)) = ub(rng);
+    if constexpr (kScale) x(L::gyroScale(i)) = ub(rng);  // scale errors of a few percent
+    x(L::clone(i)) = ua(rng);
   }
   return x;
 }
@@ -70,19 +71,20 @@ void accelJacobian(Params<N, double> p, unsigned seed) {
   CHECK(worst < 1e-6);
 }
 
-template <int N>
+template <int N, bool kScale>
 void gyroJacobian(unsigned seed) {
+  constexpr int D = StateLayout<N, kScale>::kDim;
   std::mt19937 rng(seed);
   const auto p = sledRigParams<N, double>();
   std::array<bool, N> use;
   use.fill(true);
   const Eigen::Matrix<double, N, 1> z = Eigen::Matrix<double, N, 1>::Random();
-  const auto x = randomFullState<N>(rng);
-  Measurement<double, N, StateLayout<N>::kDim> m;
+  const auto x = randomFullState<N, kScale>(rng);
+  Measurement<double, N, D> m;
   gyroMeasurement<N, double>(p, x, z, use, m);
-  const auto num = centralDiff<N, StateLayout<N>::kDim>(
-      [&](const X<N>& xx) {
-        Measurement<double, N, StateLayout<N>::kDim> mm;
+  const auto num = centralDiff<N, D>(
+      [&](const X<N, kScale>& xx) {
+        Measurement<double, N, D> mm;
         gyroMeasurement<N, double>(p, xx, z, use, mm);
         return Eigen::Matrix<double, N, 1>(-mm.y);
       },
@@ -124,9 +126,11 @@ Params<N, double> offsetMounts() {
 
 }  // namespace
 
-TEST_CASE("gyro H matches finite differences (N = 2, 3)") {
-  gyroJacobian<2>(11);
-  gyroJacobian<3>(12);
+TEST_CASE("gyro H matches finite differences (N = 2, 3; with and without scale states)") {
+  gyroJacobian<2, false>(11);
+  gyroJacobian<3, false>(12);
+  gyroJacobian<2, true>(13);
+  gyroJacobian<3, true>(14);
 }
 
 TEST_CASE("DMF accelerometer H matches finite differences, N = 2, thesis mounting") {

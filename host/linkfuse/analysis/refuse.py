@@ -21,13 +21,14 @@ import numpy as np
 
 from .. import _core
 from ..capture.session import load_table
-from ..fusion import _FILTERS, SENSOR_SETS, rig_params
+from ..fusion import SENSOR_SETS, make_filter, rig_params
 from ..sim.rig import RigSpec
 from ..sim.sensors import SensorSuite
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Smoothed [q, qd, b_g, k_g] means (T, 4N) and variances (T, 4N) from run_batch(store_smoother=True)."""
-    m = 4 * n
+    """Smoothed means and variances of every state but the clones ([q, qd, b_g] and, in the build
+    with scale states, k_g) from run_batch(store_smoother=True)."""
+    m = out["x"].shape[1] - n
     x, P = out["x"][:, :m], out["P"][:, :m, :m]
     xp, Pp, Phi = out["x_prior"][:, :m], out["P_prior"][:, :m, :m], out["Phi"]
     T = len(x)
@@ -110,7 +111,7 @@ def refuse(session: str | Path, params: dict | None = None, method: str = "conve
             for name in ("mag_a", "mag_b"):
                 if name in calibration[i]:
                     arr[name][:, i] = apply_calibration(arr[name][:, i], calibration[i][name])
-    f = _FILTERS[n](p)
+    f = make_filter(p)
     t0 = time.perf_counter()
     out = f.run_batch(np.ascontiguousarray(arr["gyro"]), np.ascontiguousarray(arr["accel"]),
                       np.ascontiguousarray(arr["mag_a"]), np.ascontiguousarray(arr["mag_b"]), flags, dt,

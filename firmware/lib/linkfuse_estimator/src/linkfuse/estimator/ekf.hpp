@@ -91,10 +91,12 @@ struct MagReference {
   bool valid = false;
 };
 
-template <int N, typename S = float>
+// kScale: compile the gyro scale-factor states in (SensorSet::estimate_gyro_scale then switches
+// them on at run time); without it the filter has 4N states and the switch is ignored.
+template <int N, typename S = float, bool kScale = false>
 class PlanarEkf {
  public:
-  using Layout = StateLayout<N>;
+  using Layout = StateLayout<N, kScale>;
   static constexpr int kDim = Layout::kDim;
   using StateVec = Vec<S, kDim>;
   using StateCov = Mat<S, kDim, kDim>;
@@ -138,10 +140,12 @@ class PlanarEkf {
         if (keep_bias && std::isfinite(bias_keep(Layout::gyroBias(i))))
           x_(Layout::gyroBias(i)) = bias_keep(Layout::gyroBias(i));
       }
-      if (scaleEstimated(i)) {
-        P_(Layout::gyroScale(i), Layout::gyroScale(i)) = sq(params_.sigma0_gyro_scale);
-        if (keep_bias && std::isfinite(bias_keep(Layout::gyroScale(i))))
-          x_(Layout::gyroScale(i)) = bias_keep(Layout::gyroScale(i));
+      if constexpr (kScale) {
+        if (scaleEstimated(i)) {
+          P_(Layout::gyroScale(i), Layout::gyroScale(i)) = sq(params_.sigma0_gyro_scale);
+          if (keep_bias && std::isfinite(bias_keep(Layout::gyroScale(i))))
+            x_(Layout::gyroScale(i)) = bias_keep(Layout::gyroScale(i));
+        }
       }
       mag_ref_[i] = MagReference<N, S>{};
     }
@@ -216,9 +220,10 @@ class PlanarEkf {
     if (params_.sensors.estimate_gyro_bias)
       for (int i = 0; i < N; ++i)
         P_(Layout::gyroBias(i), Layout::gyroBias(i)) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
-    for (int i = 0; i < N; ++i)
-      if (scaleEstimated(i))
-        P_(Layout::gyroScale(i), Layout::gyroScale(i)) += sq(params_.gyro_scale_rw_per_sqrt_s) * dt_s;
+    if constexpr (kScale)
+      for (int i = 0; i < N; ++i)
+        if (scaleEstimated(i))
+          P_(Layout::gyroScale(i), Layout::gyroScale(i)) += sq(params_.gyro_scale_rw_per_sqrt_s) * dt_s;
     clampJoints();
     checkHealth();
   }
@@ -286,8 +291,9 @@ class PlanarEkf {
     }
     Mat<S, M, kDim> kt = pht.transpose();  // K^T = S^{-1} H P
     choleskySolveInPlace<S, M, kDim>(l, kt);
-    if (scale_hold_s_ > S(0))  // scale states held: zero gain (the Joseph form below holds for any K)
-      for (int i = 0; i < N; ++i) kt.col(Layout::gyroScale(i)).setZero();
+    if constexpr (kScale)
+      if (scale_hold_s_ > S(0))  // scale states held: zero gain (the Joseph form below holds for any K)
+        for (int i = 0; i < N; ++i) kt.col(Layout::gyroScale(i)).setZero();
     Mat<S, M, 1> siy = m.y;
     choleskySolveInPlace<S, M, 1>(l, siy);
     nis_[int(kind)] += m.y.dot(siy.col(0));  // y^T S^{-1} y, summed over this step's updates
@@ -354,7 +360,7 @@ class PlanarEkf {
   static S sq(S v) { return v * v; }
   S scale_hold_s_ = S(0);  // time left in which the scale states are held
   bool scaleEstimated(int i) const {
-    return params_.sensors.estimate_gyro_scale && (i > 0 || params_.sensors.gyro_scale_base_link);
+    return kScale && params_.sensors.estimate_gyro_scale && (i > 0 || params_.sensors.gyro_scale_base_link);
   }
   template <int M>
   static int countRows(const Measurement<S, M, kDim>& m) {

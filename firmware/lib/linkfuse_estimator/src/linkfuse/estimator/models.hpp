@@ -46,11 +46,11 @@ struct Measurement {
 // H = [0 | (1 + k_i) .. (1 + k_i) (j <= i) 0 .. | e_i | omega_i e_i | 0].
 // `use` selects the rows that take part; the others get y = 0, H = 0 and a decoupled R, which
 // makes the shared update ignore them exactly.
-template <int N, typename S>
-inline void gyroMeasurement(const Params<N, S>& p, const Vec<S, StateLayout<N>::kDim>& x,
+template <int N, typename S, int D>
+inline void gyroMeasurement(const Params<N, S>& p, const Vec<S, D>& x,
                             const Vec<S, N>& z_link_rad_s, const std::array<bool, N>& use,
-                            Measurement<S, N, StateLayout<N>::kDim>& m) {
-  using L = StateLayout<N>;
+                            Measurement<S, N, D>& m) {
+  using L = LayoutOfDim<N, D>;
   m.H.setZero();
   m.R.setZero();
   m.y.setZero();
@@ -60,10 +60,13 @@ inline void gyroMeasurement(const Params<N, S>& p, const Vec<S, StateLayout<N>::
     omega += x(L::rate(i));
     m.R(i, i) = var;
     if (!use[i]) continue;
-    const S gain = S(1) + x(L::gyroScale(i));
+    S gain = S(1);
+    if constexpr (L::kHasScale) {
+      gain += x(L::gyroScale(i));
+      m.H(i, L::gyroScale(i)) = omega;
+    }
     for (int j = 0; j <= i; ++j) m.H(i, L::rate(j)) = gain;
     m.H(i, L::gyroBias(i)) = S(1);
-    m.H(i, L::gyroScale(i)) = omega;
     m.y(i) = z_link_rad_s(i) - (gain * omega + x(L::gyroBias(i)));
   }
 }
@@ -110,13 +113,13 @@ inline void addProjectedAccel(const Params<N, S>& p, int k, const Vec2<S>& pos_l
 // so H = dh/dx - dpseudo/dx, and its noise G v (G = dpseudo/da) correlates rows i-1 and i:
 // R = sigma_a^2 G G^T, built in full. ω's sign is not observable here (H -> 0 as ω -> 0).
 // Returns false if the dynamics could not be evaluated.
-template <int N, typename S>
+template <int N, typename S, int D>
 inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S>& cf,
-                             const Vec<S, StateLayout<N>::kDim>& x,
+                             const Vec<S, D>& x,
                              const std::array<Vec2<S>, N>& a_link_m_s2,
                              const std::array<bool, N>& imu_ok,
-                             Measurement<S, N, StateLayout<N>::kDim>& m) {
-  using L = StateLayout<N>;
+                             Measurement<S, N, D>& m) {
+  using L = LayoutOfDim<N, D>;
   const Vec<S, N> q = x.template segment<N>(L::kAngle);
   const Vec<S, N> qd = x.template segment<N>(L::kRate);
   const Vec<S, N> th = cumulative<N, S>(q);
@@ -201,11 +204,11 @@ inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S
 // isotropic under rotation). Not modelled: the correlation between v_prev and phi created when
 // z_prev itself updated the state; it is small when the gyro dominates between magnetometer
 // samples, and the consistency tests check it.
-template <int N, typename S>
-inline void magMeasurement(const Vec<S, StateLayout<N>::kDim>& x, int link, MagModel model,
+template <int N, typename S, int D>
+inline void magMeasurement(const Vec<S, D>& x, int link, MagModel model,
                            const Vec2<S>& z_link_uT, S var_uT2, const Vec2<S>& ref_uT,
-                           S ref_var_uT2, Measurement<S, 2, StateLayout<N>::kDim>& m) {
-  using L = StateLayout<N>;
+                           S ref_var_uT2, Measurement<S, 2, D>& m) {
+  using L = LayoutOfDim<N, D>;
   S theta = S(0);
   for (int j = 0; j <= link; ++j) theta += x(L::angle(j));
   m.H.setZero();
