@@ -6,7 +6,8 @@ FD, the simulator's per-sensor readings as the sensors. What this proves: `pio r
 virtual_mount` builds; discovery finds both nodes from STATUS with the firmware version; every
 sample arrives (sequence continuity, nothing lost or duplicated); the fused STATE follows the
 simulated truth within a stated RMSE; a configuration command during streaming is refused; the
-HIL rig checks (test_rig.py) pass on the virtual rig.
+HIL rig checks (test_rig.py) pass on the virtual rig; the fusion node's rig model is set over CAN
+(`set_config`, keys from the DBC) and a bad value is refused.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import pytest
 
 from linkfuse import rigcheck
 from linkfuse.capture.candump import read_log
-from linkfuse.capture.live import capture, send_command
+from linkfuse.capture.live import capture, send_command, set_config
 from linkfuse.capture.session import load_table
 from linkfuse.protocol import BatchDecoder
 from linkfuse.sim.scenario import sled_run
@@ -55,6 +56,10 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
         assert pty.startswith("/dev/"), proc.stderr.read()
         bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
         decoder = BatchDecoder()
+        # The fusion node's rig model over CAN before the run (the demo's tuned process noise), and
+        # an impossible value refused.
+        res = set_config(bus, decoder, 1, {"TORQUE_PSD_N2M2S": 0.001, "L1_MASS_KG": -1.0})
+        assert res == {"TORQUE_PSD_N2M2S": "OK", "L1_MASS_KG": "BAD_ARGUMENT"}
         threading.Timer(2.5, lambda: send_command(bus, decoder, "SET_RATE", token=9, arg=500)).start()
         try:
             summary = capture(bus, tmp_path / "s", quiet=True, discover_s=1.0, start=True, duration=15)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import sys
 
 
@@ -67,6 +68,59 @@ def _bench(args: argparse.Namespace) -> int:
     return 2
 
 
+def _configure(args) -> int:
+    import json
+
+    import can
+
+    from .capture.live import config_keys, open_bus, set_config
+    from .protocol import BatchDecoder
+
+    decoder = BatchDecoder()
+    if args.list:
+        for name, key in sorted(config_keys(decoder).items(), key=lambda kv: kv[1]):
+            print(f"{key:4d}  {name}")
+        return 0
+    values: dict[str, float] = {}
+    if args.file:
+        try:
+            values.update({str(k): float(v) for k, v in json.loads(Path(args.file).read_text()).items()})
+        except (OSError, ValueError, AttributeError) as e:
+            print(f"configure: {args.file}: {e} (want a JSON object of KEY: number)", file=sys.stderr)
+            return 2
+    for item in args.set or []:
+        k, sep, v = item.partition("=")
+        try:
+            values[k.strip().upper()] = float(v)
+        except ValueError:
+            sep = ""
+        if not sep:
+            print(f"configure: --set {item}: want KEY=NUMBER", file=sys.stderr)
+            return 2
+    if not values and not args.save:
+        print("configure: nothing to send (--set KEY=VALUE, --file, --save; --list shows the keys)", file=sys.stderr)
+        return 2
+    if not (args.can or args.interface):
+        print("configure: give the bus: --can CH or --interface NAME --channel CH", file=sys.stderr)
+        return 2
+    args.replay = None
+    try:
+        bus = open_bus(args)
+    except (can.CanError, OSError, ValueError, ImportError) as exc:
+        print(f"configure: cannot open the CAN bus: {exc}", file=sys.stderr)
+        return 1
+    try:
+        res = set_config(bus, decoder, args.node, values, save=args.save)
+    except (ValueError, TimeoutError) as e:
+        print(f"configure: {e}", file=sys.stderr)
+        return 1
+    finally:
+        bus.shutdown()
+    for k, r in res.items():
+        print(f"{k:22s} {r}")
+    return 0 if all(r == "OK" for r in res.values()) else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="linkfuse", description="linkfuse host tools")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -97,6 +151,20 @@ def main(argv: list[str] | None = None) -> int:
     from .capture.cli import add_capture_args, run_capture
     add_capture_args(c)
     c.set_defaults(func=run_capture)
+
+    cf = sub.add_parser("configure", help="set a node's configuration (the fusion node's rig model) over CAN")
+    cf.add_argument("--node", type=int, default=1, help="node id (default 1, the fusion node)")
+    cf.add_argument("--set", action="append", metavar="KEY=VALUE", help="e.g. L2_LENGTH_M=0.31 (repeatable)")
+    cf.add_argument("--file", help="JSON object of KEY: value")
+    cf.add_argument("--save", action="store_true", help="SAVE_CONFIG afterwards (kept in EEPROM/flash)")
+    cf.add_argument("--list", action="store_true", help="list the keys (from the DBC) and exit")
+    cf.add_argument("--can", metavar="CH", help="SocketCAN channel (CAN FD)")
+    cf.add_argument("--interface", help="python-can interface (slcan, pcan, ...)")
+    cf.add_argument("--channel", help="channel for --interface")
+    cf.add_argument("--bitrate", type=int, default=None)
+    cf.add_argument("--data-bitrate", type=int, default=None)
+    cf.add_argument("--classic", action="store_true", help="classic CAN bus (no FD)")
+    cf.set_defaults(func=_configure)
 
     se = sub.add_parser("session", help="session tools")
     se_sub = se.add_subparsers(dest="session_cmd", required=True)

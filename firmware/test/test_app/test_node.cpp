@@ -13,6 +13,7 @@
 #include <deque>
 #include <vector>
 
+#include <generated/linkfuse_can.h>
 #include <linkfuse/app/node.hpp>
 
 using namespace linkfuse;
@@ -321,4 +322,51 @@ TEST_CASE("timer ticks the loop missed count as dropped samples; SPI errors and 
   CHECK(node.status().samples_dropped == 4);
   CHECK(node.status().spi_errors == 65535);
   CHECK(node.status().bus_off_count == 3);
+}
+
+TEST_CASE("the rig model's SET_CONFIG keys are the DBC's arg2 values") {
+  // Host and firmware share the keys through shared/linkfuse.dbc (VAL_ COMMAND arg2); the
+  // generated defines must name the fields the node decodes, in the same order.
+  RigModel r = RigModel::thesisRig();
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_GYRO_NOISE_RAD_S_CHOICE) == &r.gyro_noise_rad_s);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_TORQUE_PSD_N2_M2_S_CHOICE) == &r.torque_psd_N2m2s);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L1_LENGTH_M_CHOICE) == &r.link[0].length_m);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L1_IMU_Y_M_CHOICE) == &r.link[0].imu_y_m);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L2_Q0_RAD_CHOICE) == &r.link[1].q0_rad);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L2_IMU_Y_M_CHOICE) == &r.link[1].imu_y_m);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L2_IMU_Y_M_CHOICE + 1) == nullptr);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_TIMING_MASTER_CHOICE) == nullptr);  // a node setting
+  CHECK(r.valid());
+}
+
+TEST_CASE("the fusion node's rig model is set over CAN, checked, hashed, stored and used by the filter") {
+  Rig r;
+  r.node.begin();
+  command(r, proto::Opcode::kSetConfig, floatBits(1.0f), NodeConfig::kFusion);
+  const std::uint32_t h0 = r.node.config().hash();
+  command(r, proto::Opcode::kSetConfig, floatBits(0.31f), LINKFUSE_CAN_COMMAND_ARG2_L2_LENGTH_M_CHOICE);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
+  CHECK(r.node.config().rig.link[1].length_m == 0.31f);
+  CHECK(r.node.filter().params().links[1].length_m == 0.31f);
+  CHECK(r.node.config().hash() != h0);
+  CHECK(lastAck(r.can).value == r.node.config().hash());
+  // invalid values are refused and change nothing
+  command(r, proto::Opcode::kSetConfig, floatBits(-1.0f), LINKFUSE_CAN_COMMAND_ARG2_L1_MASS_KG_CHOICE);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));
+  command(r, proto::Opcode::kSetConfig, floatBits(NAN), LINKFUSE_CAN_COMMAND_ARG2_GYRO_NOISE_RAD_S_CHOICE);
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));
+  command(r, proto::Opcode::kSetConfig, floatBits(2.0f), LINKFUSE_CAN_COMMAND_ARG2_L1_Q0_RAD_CHOICE);  // past q_max
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));
+  command(r, proto::Opcode::kSetConfig, floatBits(1.0f), 60);  // no such key
+  CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));
+  CHECK(r.node.config().rig.link[0].mass_kg == RigModel::thesisRig().link[0].mass_kg);
+  // kept by SAVE_CONFIG and loaded at the next boot
+  command(r, proto::Opcode::kSaveConfig);
+  MockSensors s2;
+  MockCan c2;
+  Node again{s2, c2, r.clock, r.storage};
+  again.begin();
+  CHECK(again.config().rig.link[1].length_m == 0.31f);
+  CHECK(again.filter().params().links[1].length_m == 0.31f);
+  CHECK(again.config().hash() == r.node.config().hash());
 }

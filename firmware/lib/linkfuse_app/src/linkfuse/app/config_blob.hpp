@@ -14,7 +14,7 @@ namespace linkfuse::app {
 
 struct ConfigBlob {
   static constexpr std::uint32_t kMagic = 0x4C464346u;  // "LFCF"
-  static constexpr std::uint16_t kVersion = 2;           // 2: timing_master added
+  static constexpr std::uint16_t kVersion = 3;           // 2: timing_master; 3: the rig model
 
   std::uint32_t magic = 0;
   std::uint16_t version = 0;

@@ -29,6 +29,78 @@ T sat(std::uint64_t v) {
 
 }  // namespace
 
+RigModel RigModel::thesisRig() {
+  const auto p = est::sledRigParams<kChainLinks, float>();
+  RigModel r;
+  for (int i = 0; i < kChainLinks; ++i) {
+    const auto& l = p.links[i];
+    r.link[i] = RigLink{l.length_m, l.mass_kg, l.com_m, l.inertia_kg_m2, l.damping_N_m_s, l.q0_rad,
+                        l.q_min_rad, l.q_max_rad, p.imu[i].pos_link_m.x(), p.imu[i].pos_link_m.y()};
+  }
+  r.gyro_noise_rad_s = p.gyro_noise_rad_s;
+  r.accel_noise_m_s2 = p.accel_noise_m_s2;
+  r.mag_noise_uT = p.mag_noise_uT;
+  r.torque_psd_N2m2s = p.torque_psd_N2m2s;
+  return r;
+}
+
+bool RigModel::valid() const {
+  bool ok = true;
+  for (const RigLink& l : link) {
+#define X(f) ok = ok && std::isfinite(l.f);
+    LF_RIG_LINK_FIELDS(X)
+#undef X
+    ok = ok && l.length_m > 0.0f && l.mass_kg > 0.0f && l.inertia_kg_m2 > 0.0f && l.damping_N_m_s >= 0.0f &&
+         l.q_min_rad < l.q_max_rad && l.q0_rad >= l.q_min_rad && l.q0_rad <= l.q_max_rad;
+  }
+#define X(f) ok = ok && std::isfinite(f) && f > 0.0f;
+  LF_RIG_GLOBAL_FIELDS(X)
+#undef X
+  return ok;
+}
+
+float* RigModel::field(std::uint16_t key) {
+  if (key >= kGlobalKeyBase && key < kLinkKeyBase) {
+    int k = key - kGlobalKeyBase;
+#define X(f) if (k-- == 0) return &f;
+    LF_RIG_GLOBAL_FIELDS(X)
+#undef X
+    return nullptr;
+  }
+  if (key < kLinkKeyBase) return nullptr;
+  const int i = (key - kLinkKeyBase) / kLinkKeyStride;
+  int k = (key - kLinkKeyBase) % kLinkKeyStride;
+  if (i >= kChainLinks) return nullptr;
+#define X(f) if (k-- == 0) return &link[i].f;
+  LF_RIG_LINK_FIELDS(X)
+#undef X
+  return nullptr;
+}
+
+void RigModel::apply(est::Params<kChainLinks, float>& p) const {
+  for (int i = 0; i < kChainLinks; ++i) {
+    const RigLink& l = link[i];
+    auto& d = p.links[i];
+    d.length_m = l.length_m;
+    d.mass_kg = l.mass_kg;
+    d.com_m = l.com_m;
+    d.inertia_kg_m2 = l.inertia_kg_m2;
+    d.damping_N_m_s = l.damping_N_m_s;
+    d.q0_rad = l.q0_rad;
+    d.q_min_rad = l.q_min_rad;
+    d.q_max_rad = l.q_max_rad;
+    p.imu[i].pos_link_m << l.imu_x_m, l.imu_y_m;
+    // the magnetometers sit beside the IMU, as on the thesis rig's mounts
+    p.mag_a[i].pos_link_m << l.imu_x_m - 0.02f, l.imu_y_m + 0.01f;
+    p.mag_b[i].pos_link_m << l.imu_x_m - 0.02f, l.imu_y_m - 0.01f;
+  }
+  p.gyro_noise_rad_s = gyro_noise_rad_s;
+  p.accel_noise_m_s2 = accel_noise_m_s2;
+  p.mag_noise_uT = mag_noise_uT;
+  p.mag_b_noise_uT = mag_noise_uT;
+  p.torque_psd_N2m2s = torque_psd_N2m2s;
+}
+
 std::uint32_t NodeConfig::hash() const {
   std::uint32_t h = 2166136261u;
   fnv(h, &node_id, 1);
@@ -41,12 +113,13 @@ std::uint32_t NodeConfig::hash() const {
   fnv(h, &nodes_on_bus, 1);
   fnv(h, chain_node, sizeof chain_node);
   fnv(h, chain_link, sizeof chain_link);
+  fnv(h, &rig, sizeof rig);  // floats only: no padding
   return h;
 }
 
 bool NodeConfig::valid() const {
   return node_id >= 1 && node_id <= LINKFUSE_MAX_NODE_ID && local_links <= kMaxLocalLinks && rate_hz >= 10 &&
-         rate_hz <= 5000 && nominal_bps >= 125000 && nodes_on_bus >= 1;
+         rate_hz <= 5000 && nominal_bps >= 125000 && nodes_on_bus >= 1 && rig.valid();
 }
 
 proto::BusConfig Node::busConfig(const NodeConfig& c) const {
@@ -77,6 +150,7 @@ void Node::begin(std::uint8_t reset_cause) {
 
 void Node::setupFilter() {
   auto p = est::sledRigParams<kChainLinks, float>();
+  cfg_.rig.apply(p);
   p.sensors = est::proposedSensorSet();
   p.sensors.rest_zeroing = true;
   ekf_.setup(p);
@@ -137,7 +211,11 @@ void Node::handleCommand(const proto::Command& c) {
         case NodeConfig::kNominalBps: n.nominal_bps = std::uint32_t(v); break;
         case NodeConfig::kDataBps: n.data_bps = std::uint32_t(v); break;
         case NodeConfig::kTimingMaster: n.timing_master = v != 0.0f; break;
-        default: return ack(c, AckResult::kBadArgument);
+        default: {
+          float* f = n.rig.field(c.arg2);
+          if (!f) return ack(c, AckResult::kBadArgument);
+          *f = v;
+        }
       }
       if (!std::isfinite(v) || !n.valid()) return ack(c, AckResult::kBadArgument);
       if (proto::busLoadWorst(busConfig(n)) > proto::kMaxBusLoad) return ack(c, AckResult::kBudgetExceeded);

@@ -17,6 +17,33 @@ constexpr int kMaxLocalLinks = 2;  // links one mount carries
 constexpr int kChainLinks = 2;     // the fusion node's chain (the thesis rig); compile-time size
 constexpr std::uint8_t kFwMajor = 0, kFwMinor = 1, kFwPatch = 0;
 
+// The fusion node's model of the rig (what the estimator needs), set over CAN with SET_CONFIG
+// (keys: the DBC's COMMAND arg2 value table) and stored with the rest of the configuration.
+// Defaults: the thesis rig (est::sledRigParams). Per chain link, then rig-wide:
+#define LF_RIG_LINK_FIELDS(X) \
+  X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q0_rad) X(q_min_rad) X(q_max_rad) X(imu_x_m) X(imu_y_m)
+#define LF_RIG_GLOBAL_FIELDS(X) X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(torque_psd_N2m2s)
+
+struct RigLink {
+#define X(f) float f = 0.0f;
+  LF_RIG_LINK_FIELDS(X)
+#undef X
+};
+
+struct RigModel {
+  RigLink link[kChainLinks];
+#define X(f) float f = 0.0f;
+  LF_RIG_GLOBAL_FIELDS(X)
+#undef X
+  // SET_CONFIG keys (= the DBC's arg2 values; a native test checks the generated defines).
+  static constexpr std::uint16_t kGlobalKeyBase = 48, kLinkKeyBase = 64, kLinkKeyStride = 32;
+  static RigModel thesisRig();
+  bool valid() const;
+  // The field a key names, or nullptr.
+  float* field(std::uint16_t key);
+  void apply(est::Params<kChainLinks, float>& p) const;
+};
+
 // Identity and rig configuration, kept in EEPROM/flash and reported as a hash in STATUS.
 struct NodeConfig {
   std::uint8_t node_id = 1;
@@ -31,7 +58,9 @@ struct NodeConfig {
   // Fusion node: chain link i is (chain_node[i], chain_link[i]) on the bus.
   std::uint8_t chain_node[kChainLinks] = {1, 2};
   std::uint8_t chain_link[kChainLinks] = {0, 0};
-  // Configuration keys for SET_CONFIG (arg2), value as float32 bits in arg.
+  RigModel rig = RigModel::thesisRig();
+  // Configuration keys for SET_CONFIG (arg2), value as float32 bits in arg; the rig model's keys
+  // are RigModel's.
   enum Key : std::uint16_t { kLocalLinks = 1, kFd = 2, kFusion = 3, kNodesOnBus = 4, kNominalBps = 5, kDataBps = 6, kTimingMaster = 7 };
 
   std::uint32_t hash() const;  // FNV-1a over the fields, in a fixed order
