@@ -100,35 +100,58 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
     return summary
 
 
-def _long_runs(long_s: float, fields, tuned) -> list[dict]:
-    """One long run per field: the 1.83 m/s sled run followed by long_s seconds of free swing
-    (it decays; gyro drift accumulates, which is where a magnetometer has to earn its keep)."""
-    from ..sim.rig import RigSpec
+LONG_SCENARIOS = ("sled", "arm")
 
+
+def _long_run(kind: str, fld: str, long_s: float):
+    from ..sim.rig import RigSpec
+    from ..sim.scenario import arm_run
+
+    if kind == "sled":
+        return sled_run(1.83, fld, seed=0, rig=RigSpec(after_impact_s=long_s))
+    return arm_run(fld, seed=0, duration_s=1.5 * long_s)
+
+
+def _long_title(kind: str, long_s: float) -> str:
+    if kind == "sled":
+        return f"sled: {long_s:g} s of swing after a 1.83 m/s impact"
+    return f"arm: {1.5 * long_s:g} s of slow arm-like motion (platform at rest, ~1 rad/s)"
+
+
+def _long_runs(long_s: float, fields, tuned) -> list[dict]:
+    """Per field, seed 0: (sled) the 1.83 m/s run followed by long_s seconds of free swing (it
+    decays; gyro drift accumulates), and (arm) 1.5 long_s seconds of slow arm-like motion through
+    the field with the platform at rest (little for DMF to see): where a magnetometer has to earn
+    its keep."""
     out = []
-    for fld in fields:
-        _progress(f"long run: {fld}, 1.83 m/s, {long_s:g} s after the impact")
-        r = sled_run(1.83, fld, seed=0, rig=RigSpec(after_impact_s=long_s))
-        for m in METHODS:
-            res = run_method(m, r.raw, r.rig, r.suite, tuned[m])
-            e = joint_rmse_deg(res, r.raw, r.truth.t_release)
-            late = joint_rmse_deg(res, r.raw, r.truth.t_impact + long_s - 5.0)
-            out.append(dict(method=m, field=fld, rmse_q1_deg=e[0], rmse_q2_deg=e[1], last5s_q1_deg=late[0],
-                            last5s_q2_deg=late[1]))
+    for kind in LONG_SCENARIOS:
+        for fld in fields:
+            _progress(f"long run: {_long_title(kind, long_s)}, {fld} field")
+            r = _long_run(kind, fld, long_s)
+            t_end = float(r.raw.t_s[-1])
+            for m in METHODS:
+                res = run_method(m, r.raw, r.rig, r.suite, tuned[m])
+                e = joint_rmse_deg(res, r.raw, r.truth.t_release)
+                late = joint_rmse_deg(res, r.raw, t_end - 5.0)
+                out.append(dict(scenario=kind, method=m, field=fld, rmse_q1_deg=e[0], rmse_q2_deg=e[1],
+                                last5s_q1_deg=late[0], last5s_q2_deg=late[1]))
     return out
 
 
 def _long_text(long_rows, long_s, fields) -> str:
-    lines = [f"long run ({long_s:g} s after a 1.83 m/s impact, seed 0): RMSE q1 / q2 over the motion window, "
-             "and over the last 5 s, deg", f"{'method':<34}" + "".join(f"{f:>34}" for f in fields)]
-    for m in METHODS:
-        cells = []
-        for fld in fields:
-            r = next(x for x in long_rows if x["method"] == m and x["field"] == fld)
-            cells.append(f"{r['rmse_q1_deg']:5.2f} /{r['rmse_q2_deg']:5.2f} (last 5 s {r['last5s_q1_deg']:4.2f} /"
-                         f"{r['last5s_q2_deg']:5.2f})")
-        lines.append(f"{m:<34}" + "".join(f"{c:>34}" for c in cells))
-    return "\n".join(lines) + "\n"
+    lines = []
+    for kind in LONG_SCENARIOS:
+        lines += [f"long run, {_long_title(kind, long_s)}, seed 0: RMSE q1 / q2 over the motion, and over the "
+                  "last 5 s, deg", f"{'method':<34}" + "".join(f"{f:>34}" for f in fields)]
+        for m in METHODS:
+            cells = []
+            for fld in fields:
+                r = next(x for x in long_rows if x["scenario"] == kind and x["method"] == m and x["field"] == fld)
+                cells.append(f"{r['rmse_q1_deg']:5.2f} /{r['rmse_q2_deg']:5.2f} (last 5 s {r['last5s_q1_deg']:4.2f} /"
+                             f"{r['last5s_q2_deg']:5.2f})")
+            lines.append(f"{m:<34}" + "".join(f"{c:>34}" for c in cells))
+        lines.append("")
+    return "\n".join(lines)
 
 
 def _write_long(out_dir, long_rows, long_s, fields) -> None:
@@ -136,16 +159,18 @@ def _write_long(out_dir, long_rows, long_s, fields) -> None:
         w = csv.DictWriter(f, fieldnames=list(long_rows[0]))
         w.writeheader()
         w.writerows(long_rows)
-    md = ["", f"## Long run: {long_s:g} s of swing after a 1.83 m/s impact (seed 0)", "",
-          "| method | " + " | ".join(f"{f}: all / last 5 s (q1, q2)" for f in fields) + " |",
-          "|---|" + "---:|" * len(fields)]
-    for m in METHODS:
-        cells = []
-        for fld in fields:
-            r = next(x for x in long_rows if x["method"] == m and x["field"] == fld)
-            cells.append(f"{r['rmse_q1_deg']:.2f} / {r['rmse_q2_deg']:.2f}; {r['last5s_q1_deg']:.2f} / "
-                         f"{r['last5s_q2_deg']:.2f}")
-        md.append(f"| {LABEL[m]} | " + " | ".join(cells) + " |")
+    md = []
+    for kind in LONG_SCENARIOS:
+        md += ["", f"## Long run, {_long_title(kind, long_s)} (seed 0)", "",
+               "| method | " + " | ".join(f"{f}: all / last 5 s (q1, q2)" for f in fields) + " |",
+               "|---|" + "---:|" * len(fields)]
+        for m in METHODS:
+            cells = []
+            for fld in fields:
+                r = next(x for x in long_rows if x["scenario"] == kind and x["method"] == m and x["field"] == fld)
+                cells.append(f"{r['rmse_q1_deg']:.2f} / {r['rmse_q2_deg']:.2f}; {r['last5s_q1_deg']:.2f} / "
+                             f"{r['last5s_q2_deg']:.2f}")
+            md.append(f"| {LABEL[m]} | " + " | ".join(cells) + " |")
     with open(out_dir / "table.md", "a") as f:
         f.write("\n".join(md) + "\n")
 
