@@ -106,3 +106,25 @@ def test_motive_csv_layout(tmp_path, fast):
     q = link2[~missing]
     assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
     assert (q[:, 3] < 0).any()  # sign not normalised, as in real exports
+
+
+def test_arm_scenario_is_smooth_inside_the_joint_limits_and_at_rest_first():
+    from linkfuse.sim.rig import RigSpec
+    from linkfuse.sim.scenario import arm_motion_truth, arm_run
+
+    rig = RigSpec()
+    tr = arm_motion_truth(rig, duration_s=6.0)
+    lo = np.array([l.q_min_rad for l in rig.links])
+    hi = np.array([l.q_max_rad for l in rig.links])
+    assert np.all(tr.q >= lo - 1e-12) and np.all(tr.q <= hi + 1e-12)
+    rest = tr.t < tr.t_release
+    assert np.all(tr.qd[rest] == 0) and np.all(tr.q[rest] == [l.q0_rad for l in rig.links])
+    dt = tr.t[1] - tr.t[0]
+    assert np.allclose(np.gradient(tr.q, dt, axis=0)[10:-10], tr.qd[10:-10], atol=1e-4)
+    # rates are continuous; the acceleration steps at release (a cosine start), so skip 1 ms there
+    away = np.abs(tr.t - tr.t_release) > 1e-3
+    assert np.allclose(np.gradient(tr.qd, dt, axis=0)[away][10:-10], tr.qdd[away][10:-10], atol=1e-3)
+    assert 0.5 < np.abs(tr.qd).max() < 1.5  # slow: about 1 rad/s
+    r = arm_run("nonuniform", seed=0, duration_s=3.0)
+    assert r.raw.accel.shape[1] == 2 and len(r.raw.t_s) > 3500
+    assert not np.any(r.raw.flags & 1)  # no accelerometer saturation in slow motion
