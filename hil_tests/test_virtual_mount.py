@@ -100,13 +100,14 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
 
 
 def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path):
-    """Frames dropped on the transport, node 2's sensors stop answering at tick 800, and node 2 is
-    killed at tick 1200: losses are counted, the fault flags and the silent node are reported,
-    node 1 keeps streaming to the end."""
+    """Frames dropped on the transport, garbled slcan lines, node 2's sensors stop answering at tick
+    800, and node 2 is killed at tick 1200: losses and corrupt frames are counted, the fault flags
+    and the silent node are reported, node 1 keeps streaming to the end."""
     run = sled_run(1.43, "uniform", seed=2)
     ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=1600)
     proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60",
-                             "--drop-every", "97", "--sensor-dead", "2:800", "--kill-node", "2:1200"],
+                             "--drop-every", "97", "--corrupt-every", "151", "--sensor-dead", "2:800",
+                             "--kill-node", "2:1200"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         pty = proc.stdout.readline().strip()
@@ -118,6 +119,8 @@ def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path)
     finally:
         proc.kill()
         proc.wait()
+    assert summary["stop_reason"] == "duration reached"  # a garbled line does not end the capture
+    assert summary["corrupt_frames"] > 10
     loss = summary["loss"]
     lost = loss["1/0"]["lost"] + loss["2/0"]["lost"]
     assert lost > 0  # every 97th frame on the transport: RAW among them

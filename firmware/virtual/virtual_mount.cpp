@@ -236,6 +236,7 @@ int main(int argc, char** argv) {
   double pace_hz = 200.0;  // SocketCAN: ticks per wall-clock second (the pty is paced by its reader)
   // Fault injection for the SIL tests.
   int drop_every = 0;                      // drop every k-th frame on the transport
+  int corrupt_every = 0;                   // garble every k-th slcan line (a serial-link glitch)
   int stop_node = 0, stop_tick = -1;       // node NODE goes silent (killed) at tick TICK
   int dead_node = 0, dead_tick = -1;       // node NODE's sensors stop answering at tick TICK
   int hang_node = 0, hang_tick = -1;       // node NODE hangs at tick TICK; its watchdog (1 s) resets it
@@ -246,6 +247,7 @@ int main(int argc, char** argv) {
     else if (!std::strcmp(argv[i], "--pace")) pace_hz = std::atof(argv[++i]);
     else if (!std::strcmp(argv[i], "--idle-exit")) idle_exit_s = std::atof(argv[++i]);
     else if (!std::strcmp(argv[i], "--drop-every")) drop_every = std::atoi(argv[++i]);
+    else if (!std::strcmp(argv[i], "--corrupt-every")) corrupt_every = std::atoi(argv[++i]);
     else if (!std::strcmp(argv[i], "--kill-node")) std::sscanf(argv[++i], "%d:%d", &stop_node, &stop_tick);
     else if (!std::strcmp(argv[i], "--sensor-dead")) std::sscanf(argv[++i], "%d:%d", &dead_node, &dead_tick);
     else if (!std::strcmp(argv[i], "--hang-node")) std::sscanf(argv[++i], "%d:%d", &hang_node, &hang_tick);
@@ -254,7 +256,7 @@ int main(int argc, char** argv) {
     std::fprintf(stderr,
                  "usage: %s --sensors STREAM.txt [--socketcan IFACE [--nodes 1,2] [--pace TICKS_PER_S]]\n"
                  "       [--idle-exit SECONDS] [--drop-every K] [--kill-node N:TICK] [--sensor-dead N:TICK]\n"
-                 "       [--hang-node N:TICK]\n",
+                 "       [--hang-node N:TICK] [--corrupt-every K]\n",
                  argv[0]);
     return 2;
   }
@@ -343,8 +345,11 @@ int main(int argc, char** argv) {
       bus.pending.pop_front();
       forEach([&](int i, Node&) { cans[i].rx.push_back(f); });
       if (!open) continue;
-      if (drop_every > 0 && ++transported % drop_every == 0) continue;  // lost on the transport
-      const bool ok = socketcan ? socketcanWrite(fd, f) : writeAll(toSlcan(f));
+      ++transported;
+      if (drop_every > 0 && transported % drop_every == 0) continue;  // lost on the transport
+      std::string line = socketcan ? std::string() : toSlcan(f);
+      if (!socketcan && corrupt_every > 0 && transported % corrupt_every == 0) line[2] = 'Z';  // not hex
+      const bool ok = socketcan ? socketcanWrite(fd, f) : writeAll(line);
       if (!ok && !socketcan) std::exit(0);  // the host closed the port
     }
     forEach([](int, Node& n) { n.poll(); });

@@ -86,6 +86,7 @@ class CaptureState:
     frames: int = 0
     unknown: int = 0
     error_frames: int = 0
+    corrupt_frames: int = 0   # lines from the adapter that did not parse (a serial link's glitch)
     busy_s: float = 0.0       # bus time of the frames received (worst-case stuffing)
     last_busy_s: float = 0.0
     load: float = 0.0
@@ -181,6 +182,13 @@ class CaptureListener(can.Listener):
             self.state.uptime[node] = up
 
     def on_error(self, exc: Exception) -> None:
+        # A frame the interface could not parse (python-can's slcan raises ValueError/IndexError on
+        # a garbled serial line) is one lost frame, not the end of the capture: count it and go on.
+        # Anything else (the adapter gone, a driver error) stops the capture with its reason.
+        if isinstance(exc, (ValueError, IndexError, KeyError)) and not isinstance(exc, can.CanError):
+            with self.lock:
+                self.state.corrupt_frames += 1
+            return
         self.state.stop_reason = f"bus error: {exc}"
         self.stop_event.set()
 
@@ -378,14 +386,16 @@ def capture(bus: can.BusABC, session_dir: str | Path, rig: dict | None = None, q
     write_manifest(d, stop_reason=stop_reason, config_mismatch=mismatch,
                    live_counts=dict(frames=listener.state.frames, unknown_id_frames=listener.state.unknown,
                                     error_frames=listener.state.error_frames,
+                                    corrupt_frames=listener.state.corrupt_frames,
                                     node_resets=len(listener.state.resets)))
     if not quiet:
         lost = sum(v["lost"] for v in summary["loss"].values())
         dup = sum(v["duplicates"] for v in summary["loss"].values())
         print(f"[capture] session {d}: {summary['raw_samples']:,} samples, {summary['state_samples']:,} states, "
               f"{lost} lost, {dup} duplicates, {summary['unknown_id_frames']} unknown-id frames, "
-              f"{summary['error_frames']} error frames", file=out)
+              f"{summary['error_frames']} error frames, {listener.state.corrupt_frames} corrupt frames", file=out)
     summary["stop_reason"] = stop_reason
+    summary["corrupt_frames"] = listener.state.corrupt_frames
     summary["config_mismatch"] = mismatch
     st = listener.state
     summary["live_frames"] = st.frames
