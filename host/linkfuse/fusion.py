@@ -28,7 +28,7 @@ METHODS = ("conventional", "dmf", "proposed", "vqf")
 REST_METHODS = ("conventional+rest", "dmf+rest", "proposed+rest", "control:gyro+accel+rest")
 # The ablation beyond the thesis (issue #8): controls, then one addition at a time and together.
 ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+scale", "proposed+rest+arn+scale",
-                    "control:gyro+accel+rest+arn")
+                    "control:gyro+accel+rest+arn", "conventional+rest+field", "proposed+rest+arn+field")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
 _SCALE_FILTERS = {2: _core.PlanarEkf2Scale}  # compiled with the gyro scale states (5N)
@@ -90,6 +90,10 @@ for _m in ("dmf", "proposed", "control:gyro+accel"):
     SENSOR_SETS[f"{_m}+rest+arn"] = dict(SENSOR_SETS[f"{_m}+rest"], adaptive_rate_noise=True)
     SENSOR_SETS[f"{_m}+rest+scale"] = dict(SENSOR_SETS[f"{_m}+rest"], estimate_gyro_scale=True)
     SENSOR_SETS[f"{_m}+rest+arn+scale"] = dict(SENSOR_SETS[f"{_m}+rest+arn"], estimate_gyro_scale=True)
+# The field-state magnetometer model (between the thesis's two): gyro + field state, and the
+# proposed filter (coupled pair) with it instead of the previous-step reference.
+SENSOR_SETS["conventional+rest+field"] = dict(SENSOR_SETS["conventional+rest"], mag_model="field")
+SENSOR_SETS["proposed+rest+arn+field"] = dict(SENSOR_SETS["proposed+rest+arn"], mag_model="field")
 
 # The tuning grids, 24 points for every method. EKF: process noise x magnetometer trust x
 # accelerometer trust (the datasheet noise, or 10x to let a filter discount accelerometer offsets;
@@ -98,6 +102,10 @@ for _m in ("dmf", "proposed", "control:gyro+accel"):
 _AN = 0.058  # per-sample BNO055 accelerometer noise from the datasheet density (see rig_params)
 EKF_GRID = [dict(torque_psd_N2m2s=q, mag_noise_uT=m, mag_b_noise_uT=m, accel_noise_m_s2=_AN * a)
             for q in (1e-4, 1e-3, 1e-2, 1e-1) for m in (0.6, 2.0, 6.0) for a in (1.0, 10.0)]
+# The field-state model's own knob (how fast the field's heading changes per metre travelled)
+# replaces the magnetometer-trust axis: 24 points as well.
+FIELD_GRID = [dict(torque_psd_N2m2s=q, field_heading_var_per_m=v, accel_noise_m_s2=_AN * a)
+              for q in (1e-4, 1e-3, 1e-2, 1e-1) for v in (0.005, 0.05, 0.5) for a in (1.0, 10.0)]
 VQF_GRID = [dict(tauAcc=a, tauMag=m, magDistRejectionEnabled=d) for a in (1.0, 3.0, 10.0)
             for m in (1.0, 3.0, 9.0, 30.0) for d in (True, False)]
 
@@ -198,7 +206,7 @@ def joint_rmse_deg(res: FusionResult, raw: RawRecording, t_from: float, t_to: fl
 
 def tune(method: str, runs: list, grid: list[dict] | None = None) -> tuple[dict, float]:
     """Picks the grid point with the lowest mean joint RMSE over the tuning runs (SledRun list)."""
-    grid = grid or (VQF_GRID if method == "vqf" else EKF_GRID)
+    grid = grid or (VQF_GRID if method == "vqf" else FIELD_GRID if "field" in method else EKF_GRID)
     best, best_err = None, np.inf
     for g in grid:
         errs = []

@@ -58,6 +58,7 @@ const char* magModelName(MagModel m) {
   switch (m) {
     case MagModel::kNone: return "none";
     case MagModel::kInitialReference: return "initial";
+    case MagModel::kFieldState: return "field";
     default: return "previous";
   }
 }
@@ -67,7 +68,7 @@ const char* magModelName(MagModel m) {
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
   X(gyro_bias_rw_rad_s_sqrt_s) X(gyro_scale_rw_per_sqrt_s) X(sigma0_gyro_scale) X(scale_hold_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
-  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma)
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma) X(field_heading_var_per_m) X(field_heading_rw_rad_sqrt_s)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
 
@@ -183,7 +184,8 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
       if (m == "none") p.sensors.mag_model = MagModel::kNone;
       else if (m == "initial") p.sensors.mag_model = MagModel::kInitialReference;
       else if (m == "previous") p.sensors.mag_model = MagModel::kPreviousStep;
-      else throw std::invalid_argument("mag_model: 'none', 'initial' or 'previous'");
+      else if (m == "field") p.sensors.mag_model = MagModel::kFieldState;
+      else throw std::invalid_argument("mag_model: 'none', 'initial', 'previous' or 'field'");
     }
     if (s.contains("mag_source")) {
       const std::string m = nb::cast<std::string>(s["mag_source"]);

@@ -370,6 +370,68 @@ TEST_CASE("adaptive rate noise: a gyro jump the model missed goes into the rates
   CHECK(inflations >= 1);
 }
 
+TEST_CASE("field-state magnetometer: a uniform field behaves like the initial reference; a field that turns with position is followed") {
+  // GIVEN a swinging chain with unknown gyro biases and magnetometers  WHEN the field is uniform
+  // THEN the field-state model (no growth with distance) learns the biases like the initial
+  // reference does; WHEN the field's heading turns with the sensor's position THEN with growth the
+  // field-state model keeps the angles, where the initial reference is pulled off.
+  struct Result {
+    double angle_rmse = 0, bias_err = 0;
+  };
+  auto run = [](MagModel model, double var_per_m, double field_turn_rad_per_m) {
+    SensorSet ss = conventionalSensorSet();
+    ss.mag_model = model;
+    auto p = testParams(ss);
+    p.field_heading_var_per_m = var_per_m;
+    p.field_heading_rw_rad_sqrt_s = 0;
+    ChainCoefficients<kN, double> cf;
+    cf.setup(p);
+    Ekf ekf;
+    ekf.setup(p);
+    std::mt19937 rng(17);
+    Truth<kN> t;
+    t.z << -M_PI / 2, 0.0, 1.5, -1.0;
+    t.bias << 0.015, -0.01;
+    Ekf::StateVec xm = ekf.x();
+    xm.head<4>() = t.z;
+    ekf.setMean(xm);
+    auto pq = p;
+    pq.torque_psd_N2m2s = 1e-5;
+    pq.gyro_bias_rw_rad_s_sqrt_s = 0;
+    SensorTruthOptions o;
+    o.mags = true;
+    double err2 = 0;
+    int n = 0;
+    for (int k = 0; k < 6000; ++k) {
+      truthStep<kN>(pq, cf, t, 1e-3, rng);
+      // the world field's heading at link 2's magnetometer turns with its x position
+      const Eigen::Matrix<double, kN, 1> th = cumulative<kN, double>(Eigen::Matrix<double, kN, 1>(t.z.head<kN>()));
+      const double x2 = 0.25 * std::cos(th(0)) + 0.23 * std::cos(th(1));
+      const double turn = field_turn_rad_per_m * x2;
+      o.field_world_uT = Eigen::Vector2d(20 * std::cos(turn), 20 * std::sin(turn));
+      ekf.step(makeSample<kN>(p, cf, t, rng, o), 1e-3);
+      if (k >= 3000) {
+        err2 += (ekf.x().head<2>() - t.z.head<2>()).squaredNorm();
+        ++n;
+      }
+    }
+    Result r;
+    r.angle_rmse = std::sqrt(err2 / n);
+    r.bias_err = (ekf.x().segment<2>(L::kGyroBias) - t.bias).cwiseAbs().maxCoeff();
+    return r;
+  };
+  const Result init_u = run(MagModel::kInitialReference, 0, 0.0);
+  const Result field_u = run(MagModel::kFieldState, 0.0, 0.0);
+  INFO("uniform: initial ref " << init_u.angle_rmse << " rad, bias err " << init_u.bias_err << "; field state "
+                               << field_u.angle_rmse << ", " << field_u.bias_err);
+  CHECK(field_u.bias_err < 0.002);
+  CHECK(field_u.angle_rmse < 2 * init_u.angle_rmse + 0.002);
+  const Result init_t = run(MagModel::kInitialReference, 0, 1.5);
+  const Result field_t = run(MagModel::kFieldState, 0.5, 1.5);
+  INFO("turning field: initial ref " << init_t.angle_rmse << " rad; field state " << field_t.angle_rmse);
+  CHECK(field_t.angle_rmse < 0.5 * init_t.angle_rmse);
+}
+
 TEST_CASE("joint clamping keeps angles inside configured limits and reports it") {
   auto p = sledRigParams<kN, double>();
   p.sensors = conventionalSensorSet();

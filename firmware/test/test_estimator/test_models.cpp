@@ -153,6 +153,34 @@ TEST_CASE("magnetometer H matches finite differences: initial and previous-step 
   magJacobian<3>(MagModel::kPreviousStep, 20);
 }
 
+TEST_CASE("field-state magnetometer H matches finite differences; the innovation wraps at pi") {
+  std::mt19937 rng(31);
+  double worst = 0;
+  for (int t = 0; t < 20; ++t) {
+    const auto x = randomFullState<3>(rng);
+    const Eigen::Vector2d z = Eigen::Vector2d::Random() * 30;
+    for (int link = 0; link < 3; ++link) {
+      Measurement<double, 1, StateLayout<3>::kDim> m;
+      REQUIRE(magHeadingMeasurement<3, double>(x, link, z, 0.36, m));
+      const auto num = centralDiff<1, StateLayout<3>::kDim>(
+          [&](const X<3>& xx) {
+            Measurement<double, 1, StateLayout<3>::kDim> mm;
+            magHeadingMeasurement<3, double>(xx, link, z, 0.36, mm);
+            // differentiate the unwrapped innovation around this point
+            return Eigen::Matrix<double, 1, 1>(-(m.y(0) + wrapPi(mm.y(0) - m.y(0))));
+          },
+          x);
+      worst = std::max(worst, relMaxError(m.H, num));
+      CHECK(std::abs(m.y(0)) <= M_PI);
+      CHECK(m.R(0, 0) == doctest::Approx(0.36 / z.squaredNorm()));
+    }
+  }
+  INFO("worst relative H error " << worst);
+  CHECK(worst < 1e-6);
+  CHECK(wrapPi(3 * M_PI / 2) == doctest::Approx(-M_PI / 2));
+  CHECK(wrapPi(-3 * M_PI / 2) == doctest::Approx(M_PI / 2));
+}
+
 TEST_CASE("DMF model equals forward-kinematics accelerations (noise-free readings)") {
   // GIVEN readings generated from positions differentiated numerically  WHEN the model is
   // evaluated at the true state  THEN the innovation is zero, for ideal and off-joint mounts.

@@ -220,6 +220,7 @@ class PlanarEkf {
     if (params_.sensors.estimate_gyro_bias)
       for (int i = 0; i < N; ++i)
         P_(Layout::gyroBias(i), Layout::gyroBias(i)) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
+    if (params_.sensors.mag_model == MagModel::kFieldState) growFieldVariance(dt_s);
     if constexpr (kScale)
       for (int i = 0; i < N; ++i)
         if (scaleEstimated(i))
@@ -432,6 +433,7 @@ class PlanarEkf {
       status_ |= kStatusMagSkipped | kStatusMagRefCaptured;
       return;
     }
+    if (model == MagModel::kFieldState) return updateFieldState(i, z, var);
     // Disturbance gate on the field norm.
     const S ref_norm = ref.z_uT.norm();
     const bool disturbed =
@@ -453,8 +455,51 @@ class PlanarEkf {
     if (model == MagModel::kPreviousStep && !disturbed) captureReference(i, z, var);
   }
 
+  // Field state: heading update, then the norm reference follows the reading (the field's
+  // magnitude changes over space too; the gate catches only a sudden jump).
+  void updateFieldState(int i, const Vec2<S>& z, S var) {
+    MagReference<N, S>& ref = mag_ref_[i];
+    const S ref_norm = ref.z_uT.norm();
+    const bool disturbed =
+        ref_norm > S(0) && std::fabs(z.norm() - ref_norm) > params_.mag_norm_tolerance * ref_norm;
+    S var_used = var;
+    if (disturbed) {
+      status_ |= kStatusMagDisturbed;
+      ++counters_.mag_gated;
+      if (params_.mag_gate_action == GateAction::kSkip) {
+        status_ |= kStatusMagSkipped;
+        return;
+      }
+      var_used *= params_.mag_gate_inflation;
+    }
+    Measurement<S, 1, kDim> m;
+    if (!magHeadingMeasurement<N, S>(x_, i, z, var_used, m)) return;
+    if (fuse<1>(m, UpdateKind::kMag)) status_ |= kStatusMagUsed;
+    if (!disturbed) ref.z_uT = z;
+  }
+
+  // Field state: the heading variance grows with the distance each magnetometer travels (its
+  // world speed from the state, times dt) and slowly with time.
+  void growFieldVariance(S dt_s) {
+    S theta = S(0), omega = S(0);
+    Vec2<S> v_joint = Vec2<S>::Zero();  // world velocity of link i's proximal joint
+    for (int i = 0; i < N; ++i) {
+      theta += x_(Layout::angle(i));
+      omega += x_(Layout::rate(i));
+      const Vec2<S> e(std::cos(theta), std::sin(theta)), e_perp(-std::sin(theta), std::cos(theta));
+      const Vec2<S>& pos = params_.mag_a[i].pos_link_m;
+      const Vec2<S> v = v_joint + omega * (pos.x() * e_perp - pos.y() * e);
+      if (mag_ref_[i].valid) {
+        const int c = Layout::clone(i);
+        P_(c, c) += params_.field_heading_var_per_m * v.norm() * dt_s + sq(params_.field_heading_rw_rad_sqrt_s) * dt_s;
+      }
+      v_joint += omega * params_.links[i].length_m * e_perp;
+    }
+  }
+
   // Initial reference: m_W = R(theta_hat) z. Previous step: z_prev = z and clone phi_i = theta_i,
-  // i.e. x' = J x with row clone(i) of J = [1 .. 1 (j <= i) 0 ..], P' = J P J^T.
+  // i.e. x' = J x with row clone(i) of J = [1 .. 1 (j <= i) 0 ..], P' = J P J^T. Field state: the
+  // same clone, plus the reading's heading: psi_i = theta_i + atan2(z), with its noise.
   void captureReference(int i, const Vec2<S>& z, S var) {
     MagReference<N, S>& ref = mag_ref_[i];
     S theta = S(0);
@@ -474,6 +519,10 @@ class PlanarEkf {
       P_.col(c) = row;
       P_(c, c) = pcc;
       x_(c) = theta;
+      if (params_.sensors.mag_model == MagModel::kFieldState && z.squaredNorm() > S(0)) {
+        x_(c) = wrapPi<S>(theta + std::atan2(z.y(), z.x()));
+        P_(c, c) += var / z.squaredNorm();
+      }
     }
     ref.valid = true;
   }
@@ -542,6 +591,13 @@ class PlanarEkf {
       P_(Layout::angle(i), Layout::angle(i)) = sq(params_.sigma0_angle_rad);
       P_(Layout::rate(i), Layout::rate(i)) = sq(params_.sigma0_rate_rad_s);
     }
+    // Field state: the field heading at the rest pose, from the rest's mean reading.
+    if (params_.sensors.mag_model == MagModel::kFieldState)
+      for (int i = 0; i < N; ++i)
+        if (rest_mag_count_[i] > 0) {
+          mag_ref_[i].valid = false;
+          captureReference(i, rest_.mag_mean_link_uT[i], coeffs_.mag_var_a_uT2 / S(rest_mag_count_[i]));
+        }
   }
 
   void zeroRowCol(int k) {

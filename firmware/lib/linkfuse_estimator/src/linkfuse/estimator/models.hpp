@@ -228,4 +228,24 @@ inline void magMeasurement(const Vec<S, D>& x, int link, MagModel model,
   m.R = (var_uT2 + ref_var_uT2) * Mat2<S>::Identity();
 }
 
+// Field-state model: the clone slot carries psi_i, the heading of the local in-plane field in
+// the world frame; the reading's heading in link i's frame is h = psi_i - theta_i.
+//   y = wrap(atan2(z_y, z_x) - (psi_i - theta_i)),  H: +1 on psi_i, -1 on q_j (j <= i),
+//   R = var / |z|^2 (isotropic component noise var seen as heading noise, small-angle).
+template <int N, typename S, int D>
+inline bool magHeadingMeasurement(const Vec<S, D>& x, int link, const Vec2<S>& z_link_uT, S var_uT2,
+                                  Measurement<S, 1, D>& m) {
+  using L = LayoutOfDim<N, D>;
+  const S n2 = z_link_uT.squaredNorm();
+  if (!(n2 > S(0))) return false;
+  S theta = S(0);
+  for (int j = 0; j <= link; ++j) theta += x(L::angle(j));
+  m.H.setZero();
+  m.H(0, L::clone(link)) = S(1);
+  for (int j = 0; j <= link; ++j) m.H(0, L::angle(j)) = S(-1);
+  m.y(0) = wrapPi<S>(std::atan2(z_link_uT.y(), z_link_uT.x()) - (x(L::clone(link)) - theta));
+  m.R(0, 0) = var_uT2 / n2;
+  return true;
+}
+
 }  // namespace linkfuse::est

@@ -14,6 +14,8 @@ enum class MagModel : unsigned char {
   kNone = 0,          // no magnetometer update
   kInitialReference,  // conventional: h = R(theta_k)^T m_W, m_W from a calibration or first reading
   kPreviousStep,      // thesis ch. 5: h = R(theta_k)^T R(phi) z_prev, phi a stochastic clone
+  kFieldState,        // beyond the thesis: the local field heading psi_i is a state (in the clone
+                      // slot) whose variance grows with the distance the sensor moves: h = psi - theta
 };
 
 enum class MagSource : unsigned char {
@@ -114,6 +116,14 @@ struct Params {
   // joint-stop hit) the scale states are held for this long (Schmidt: their gain is zero, the
   // covariance stays consistent), so impact transients are not learned as scale errors.
   S scale_hold_s = S(0.3);
+
+  // Field-state magnetometer model (MagModel::kFieldState): the field heading's variance grows
+  // by field_heading_var_per_m for every metre the magnetometer moves (a field whose direction
+  // changes over space: 0 for a uniform field, which makes the model the initial reference; large,
+  // and the reading only constrains the change since the last one, the previous-step model), plus
+  // a slow random walk in time.
+  S field_heading_var_per_m = S(0.05);   // rad^2 per m travelled
+  S field_heading_rw_rad_sqrt_s = S(1e-3);
 
   // Magnetic disturbance gating: relative deviation of |z| from the reference norm.
   S mag_norm_tolerance = S(0.15);
