@@ -190,9 +190,10 @@ def main(argv: list[str] | None = None) -> int:
     rf = sub.add_parser("refuse", help="re-run the firmware's filter (and an RTS smoother) on a session's raw samples")
     rf.add_argument("session")
     rf.add_argument("--config", default=None, help="JSON: filter_params, tuning, calibration, method")
-    rf.add_argument("--method", default="conventional",
-                    choices=["conventional", "dmf", "proposed", "conventional+rest", "dmf+rest", "proposed+rest"],
-                    help="sensor set when the session's manifest does not name one")
+    rf.add_argument("--method", default=None,
+                    choices=sorted(__import__("linkfuse.fusion", fromlist=["SENSOR_SETS"]).SENSOR_SETS),
+                    help="sensor set when the session's manifest does not name one (default: the fusion "
+                         "node's, linkfuse.fusion.NODE_METHOD)")
     rf.add_argument("--take", default=None, help="OptiTrack export to compare onboard, offline and smoothed with")
     rf.add_argument("--out", default=None)
     rf.set_defaults(func=lambda a: __import__("linkfuse.analysis.refuse", fromlist=["main"]).main(

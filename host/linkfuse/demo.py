@@ -17,10 +17,10 @@ import numpy as np
 
 
 def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform", seed: int = 0,
-         method: str = "proposed+rest") -> int:
+         method: str | None = None) -> int:
     from .analysis.compare import compare
     from .capture.live import capture
-    from .fusion import run_ekf
+    from .fusion import NODE_METHOD, run_ekf
     from .sim.optitrack import write_motive_csv
     from .sim.scenario import sled_run
     from .sim.stream import RigSender, rig_frames
@@ -35,6 +35,7 @@ def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform
     # The fusion node's onboard filter: the best of the accuracy benchmark, with the tuning the
     # benchmark chose for it (docs/accuracy/table.md).
     tuning = {"torque_psd_N2m2s": 0.001, "mag_noise_uT": 0.6, "mag_b_noise_uT": 0.6, "accel_noise_m_s2": 0.58}
+    method = method or NODE_METHOD
     say(f"2/5 running the node's filter ({method}) on the raw samples")
     res = run_ekf(run.raw, run.rig, run.suite, method, tuning)
     frames = rig_frames(run, state=res.raw_out)

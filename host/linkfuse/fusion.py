@@ -94,6 +94,8 @@ for _m in ("dmf", "proposed", "control:gyro+accel"):
 # proposed filter (coupled pair) with it instead of the previous-step reference.
 SENSOR_SETS["conventional+rest+field"] = dict(SENSOR_SETS["conventional+rest"], mag_model="field")
 SENSOR_SETS["proposed+rest+arn+field"] = dict(SENSOR_SETS["proposed+rest+arn"], mag_model="field")
+# What the fusion node runs (firmware/lib/linkfuse_app Node::setupFilter): keep the two in step.
+NODE_METHOD = "proposed+rest+arn"
 
 # The tuning grids, 24 points for every method. EKF: process noise x magnetometer trust x
 # accelerometer trust (the datasheet noise, or 10x to let a filter discount accelerometer offsets;

@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import _core
 from ..capture.session import load_table
-from ..fusion import SENSOR_SETS, make_filter, rig_params
+from ..fusion import NODE_METHOD, SENSOR_SETS, make_filter, rig_params
 from ..sim.rig import RigSpec
 from ..sim.sensors import SensorSuite
 
@@ -131,7 +131,7 @@ def refuse(session: str | Path, params: dict | None = None, method: str = "conve
                     len(t) * n)
 
 
-def main(session: str, config: str | None = None, method: str = "conventional", take: str | None = None,
+def main(session: str, config: str | None = None, method: str | None = None, take: str | None = None,
          out_dir: str | None = None) -> int:
     params = tuning = calibration = None
     if config:
@@ -141,6 +141,7 @@ def main(session: str, config: str | None = None, method: str = "conventional", 
         calibration = cfg.get("calibration")
         method = cfg.get("method", method)
     man_path = Path(session) / "manifest.json"
+    method = method or NODE_METHOD
     rig = (json.loads(man_path.read_text()).get("rig") or {}) if man_path.exists() else {}
     if calibration is None:
         calibration = rig.get("calibration")

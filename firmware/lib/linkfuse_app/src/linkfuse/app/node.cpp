@@ -151,8 +151,10 @@ void Node::begin(std::uint8_t reset_cause) {
 void Node::setupFilter() {
   auto p = est::sledRigParams<kChainLinks, float>();
   cfg_.rig.apply(p);
+  // host: linkfuse.fusion.NODE_METHOD ("proposed+rest+arn") names this sensor set
   p.sensors = est::proposedSensorSet();
   p.sensors.rest_zeroing = true;
+  p.sensors.adaptive_rate_noise = true;
   ekf_.setup(p);
   for (bool& h : have_) h = false;
 }
