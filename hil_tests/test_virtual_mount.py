@@ -7,7 +7,8 @@ virtual_mount` builds; discovery finds both nodes from STATUS with the firmware 
 sample arrives (sequence continuity, nothing lost or duplicated); the fused STATE follows the
 simulated truth within a stated RMSE; a configuration command during streaming is refused; the
 HIL rig checks (test_rig.py) pass on the virtual rig; the fusion node's rig model is set over CAN
-(`set_config`, keys from the DBC) and a bad value is refused.
+(`set_config`, keys from the DBC) and a bad value is refused; `refuse` (the firmware's filter
+re-run offline) reproduces the node's STATE.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import numpy as np
 import pytest
 
 from linkfuse import rigcheck
+from linkfuse.analysis.refuse import refuse
 from linkfuse.capture.candump import read_log
 from linkfuse.capture.live import capture, send_command, set_config
 from linkfuse.capture.session import load_table
@@ -97,6 +99,12 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
     assert rigcheck.check_rates(session) == []
     assert rigcheck.check_static_noise(session, 0.05, 0.45) == []
     assert rigcheck.check_swing(session, 1.1, 1.8) == []
+    # The firmware's filter re-run offline on the recorded RAW (double precision, the firmware's
+    # compiled-in defaults, the node's sensor set, the process noise set over CAN above) reproduces
+    # the node's STATE (single precision on the mount).
+    r = refuse(session, tuning={"torque_psd_N2m2s": 0.001})
+    diff = np.degrees(r.q_filter - r.q_onboard)
+    assert np.all(np.sqrt(np.mean(diff ** 2, axis=0)) < 0.01) and np.all(np.abs(diff).max(axis=0) < 0.05), diff
 
 
 def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path):

@@ -7,6 +7,8 @@ python-can virtual bus -> capture into a session -> compare with the simulated O
 
 from __future__ import annotations
 
+import json
+
 import sys
 import threading
 import time
@@ -20,7 +22,7 @@ def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform
          method: str | None = None) -> int:
     from .analysis.compare import compare
     from .capture.live import capture
-    from .fusion import NODE_METHOD, run_ekf
+    from .fusion import NODE_METHOD, rig_params, run_ekf
     from .sim.optitrack import write_motive_csv
     from .sim.scenario import sled_run
     from .sim.stream import RigSender, rig_frames
@@ -49,7 +51,7 @@ def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform
     sender.start()
     # The rig configuration the capture records: what the node's filter ran with (calibration of
     # each magnetometer, the method and its tuning), so `linkfuse refuse` can re-run it exactly.
-    rig_cfg = {"method": method, "tuning": tuning,
+    rig_cfg = {"method": method, "tuning": tuning, "filter_params": json.loads(json.dumps(rig_params(run.rig, run.suite), default=float)),
                "calibration": [{k: {kk: np.asarray(vv).tolist() for kk, vv in v.items()} for k, v in c.items()}
                                for c in run.raw.calibration]}
     try:

@@ -74,8 +74,8 @@ def demo_dir(tmp_path_factory):
 def test_refuse_reproduces_the_onboard_filter(demo_dir):
     import json
     man = json.loads((demo_dir / "session" / "manifest.json").read_text())
-    r = refuse(demo_dir / "session", method=man["rig"]["method"], calibration=man["rig"]["calibration"],
-               tuning=man["rig"]["tuning"])
+    r = refuse(demo_dir / "session", params=man["rig"]["filter_params"], method=man["rig"]["method"],
+               calibration=man["rig"]["calibration"], tuning=man["rig"]["tuning"])
     assert r.q_onboard is not None
     assert np.max(np.abs(r.q_filter - r.q_onboard)) < 2e-4  # STATE carries angles at 1e-4 rad
     assert cli_main(["refuse", str(demo_dir / "session"), "--take", str(demo_dir / "optitrack_take.csv")]) == 0

@@ -21,9 +21,7 @@ import numpy as np
 
 from .. import _core
 from ..capture.session import load_table
-from ..fusion import NODE_METHOD, SENSOR_SETS, make_filter, rig_params
-from ..sim.rig import RigSpec
-from ..sim.sensors import SensorSuite
+from ..fusion import NODE_METHOD, SENSOR_SETS, make_filter
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed means and variances of every state but the clones ([q, qd, b_g] and, in the build
@@ -90,19 +88,22 @@ def session_arrays(session: str | Path, chain: list[tuple[int, int]] | None = No
         flags[:, i] = fl
         for name in ("mag_a", "mag_b"):
             arrays[name][:, i] = np.nan_to_num(arrays[name][:, i])
-    dt = np.diff(common, prepend=common[0] - 1000) * 1e-6
+    c64 = common.astype(np.int64)
+    dt = np.diff(c64, prepend=c64[0] - 1000) * 1e-6
     return common * 1e-6, arrays, flags, dt
 
 
-def refuse(session: str | Path, params: dict | None = None, method: str = "conventional",
+def refuse(session: str | Path, params: dict | None = None, method: str | None = None,
            calibration: list[dict] | None = None, tuning: dict | None = None,
            chain: list[tuple[int, int]] | None = None) -> Refusion:
     import time
 
     t, arr, flags, dt = session_arrays(session, chain)
     n = arr["gyro"].shape[1]
-    p = params or rig_params(RigSpec(), SensorSuite())
-    p["sensors"] = {**p["sensors"], **SENSOR_SETS.get(method, {})}
+    # Without recorded parameters: the firmware's compiled-in defaults (what an unconfigured
+    # fusion node runs), not the simulator's rig.
+    p = params or _core.default_params(n)
+    p["sensors"] = {**p["sensors"], **SENSOR_SETS[method or NODE_METHOD]}
     for k, v in (tuning or {}).items():
         p[k] = v
     if calibration:
@@ -147,6 +148,8 @@ def main(session: str, config: str | None = None, method: str | None = None, tak
         calibration = rig.get("calibration")
     if tuning is None:
         tuning = rig.get("tuning")
+    if params is None:
+        params = rig.get("filter_params")
     if not config and "method" in rig:
         method = rig["method"]
     r = refuse(session, params, method, calibration, tuning)
