@@ -60,11 +60,14 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
         decoder = BatchDecoder()
         # The fusion node's rig model over CAN before the run (the demo's tuned process noise), and
         # an impossible value refused.
-        res = set_config(bus, decoder, 1, {"TORQUE_PSD_N2M2S": 0.001, "L1_MASS_KG": -1.0})
-        assert res == {"TORQUE_PSD_N2M2S": "OK", "L1_MASS_KG": "BAD_ARGUMENT"}
+        rig_model = {"TORQUE_PSD_N2M2S": 0.001, "L2_MASS_KG": 0.54, "L1_DAMPING_N_M_S": 0.0002,
+                     "L2_IMU_X_M": 0.25}  # the simulated rig's values where they differ from the defaults
+        res = set_config(bus, decoder, 1, {**rig_model, "L1_INERTIA_KG_M2": -1.0})
+        assert res == {**{k: "OK" for k in rig_model}, "L1_INERTIA_KG_M2": "BAD_ARGUMENT"}
         threading.Timer(2.5, lambda: send_command(bus, decoder, "SET_RATE", token=9, arg=500)).start()
         try:
-            summary = capture(bus, tmp_path / "s", quiet=True, discover_s=1.0, start=True, duration=15)
+            summary = capture(bus, tmp_path / "s", quiet=True, discover_s=1.0, start=True, duration=15,
+                              rig={"rig_model": rig_model})  # what was set above, as a lab's rig file would
         finally:
             bus.shutdown()
     finally:
@@ -101,8 +104,8 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
     assert rigcheck.check_swing(session, 1.1, 1.8) == []
     # The firmware's filter re-run offline on the recorded RAW (double precision, the firmware's
     # compiled-in defaults, the node's sensor set, the process noise set over CAN above) reproduces
-    # the node's STATE (single precision on the mount).
-    r = refuse(session, tuning={"torque_psd_N2m2s": 0.001})
+    # the node's STATE (single precision on the mount); the rig model comes from the manifest.
+    r = refuse(session)
     diff = np.degrees(r.q_filter - r.q_onboard)
     assert np.all(np.sqrt(np.mean(diff ** 2, axis=0)) < 0.01) and np.all(np.abs(diff).max(axis=0) < 0.05), diff
 

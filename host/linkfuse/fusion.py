@@ -14,6 +14,8 @@ grid for every method.
 
 from __future__ import annotations
 
+import json
+
 import time
 from dataclasses import dataclass, field
 
@@ -96,6 +98,41 @@ SENSOR_SETS["conventional+rest+field"] = dict(SENSOR_SETS["conventional+rest"], 
 SENSOR_SETS["proposed+rest+arn+field"] = dict(SENSOR_SETS["proposed+rest+arn"], mag_model="field")
 # What the fusion node runs (firmware/lib/linkfuse_app Node::setupFilter): keep the two in step.
 NODE_METHOD = "proposed+rest+arn"
+
+_RIG_LINK_FIELDS = ("length_m", "mass_kg", "com_m", "inertia_kg_m2", "damping_N_m_s", "q0_rad", "q_min_rad",
+                    "q_max_rad")
+_RIG_GLOBAL = {"GYRO_NOISE_RAD_S": ("gyro_noise_rad_s",), "ACCEL_NOISE_M_S2": ("accel_noise_m_s2",),
+               "MAG_NOISE_UT": ("mag_noise_uT", "mag_b_noise_uT"), "TORQUE_PSD_N2M2S": ("torque_psd_N2m2s",)}
+
+
+def apply_rig_model(params: dict, rig_model: dict[str, float]) -> dict:
+    """Applies the fusion node's rig model as set with `linkfuse configure` (SET_CONFIG key names:
+    L1_LENGTH_M, ..., TORQUE_PSD_N2M2S) to filter parameters, the way the node does
+    (RigModel::apply in firmware/lib/linkfuse_app): the magnetometers sit beside the IMU."""
+    p = json.loads(json.dumps(params, default=float))
+    for key, value in rig_model.items():
+        value = float(value)
+        if key in _RIG_GLOBAL:
+            for name in _RIG_GLOBAL[key]:
+                p[name] = value
+            continue
+        link, _, field = key.partition("_")
+        if not (link[:1] == "L" and link[1:].isdigit() and 1 <= int(link[1:]) <= len(p["links"])):
+            raise ValueError(f"rig model: unknown key {key}")
+        i = int(link[1:]) - 1
+        by_key = {f.upper(): f for f in _RIG_LINK_FIELDS}
+        name = field.lower()
+        if field in by_key:
+            p["links"][i][by_key[field]] = value
+        elif name in ("imu_x_m", "imu_y_m"):
+            pos = list(p["imu"][i]["pos_link_m"])
+            pos[0 if name == "imu_x_m" else 1] = value
+            p["imu"][i]["pos_link_m"] = pos
+            p["mag_a"][i]["pos_link_m"] = [pos[0] - 0.02, pos[1] + 0.01]
+            p["mag_b"][i]["pos_link_m"] = [pos[0] - 0.02, pos[1] - 0.01]
+        else:
+            raise ValueError(f"rig model: unknown key {key}")
+    return p
 
 # The tuning grids, 24 points for every method. EKF: process noise x magnetometer trust x
 # accelerometer trust (the datasheet noise, or 10x to let a filter discount accelerometer offsets;

@@ -79,3 +79,24 @@ def test_cli_input_errors(capsys):
     assert "KEY=NUMBER" in err and "nothing to send" in err and "give the bus" in err
     assert main(["configure", "--list"]) == 0
     assert "L2_IMU_Y_M" in capsys.readouterr().out
+
+
+def test_rig_model_applies_to_filter_parameters_like_the_node():
+    from linkfuse import _core
+    from linkfuse.fusion import apply_rig_model
+
+    p = apply_rig_model(_core.default_params(2), {"L2_LENGTH_M": 0.31, "L1_IMU_Y_M": 0.01, "MAG_NOISE_UT": 0.9,
+                                                  "TORQUE_PSD_N2M2S": 0.004})
+    assert p["links"][1]["length_m"] == 0.31 and p["links"][0]["length_m"] == 0.25
+    assert p["imu"][0]["pos_link_m"] == [0.25, 0.01]
+    assert p["mag_a"][0]["pos_link_m"] == [0.23, 0.02] and p["mag_b"][0]["pos_link_m"] == [0.23, 0.0]
+    assert p["mag_noise_uT"] == p["mag_b_noise_uT"] == 0.9 and p["torque_psd_N2m2s"] == 0.004
+    _core.PlanarEkf2(p)  # the binding takes them
+    with pytest.raises(ValueError, match="unknown key L3_LENGTH_M"):
+        apply_rig_model(_core.default_params(2), {"L3_LENGTH_M": 0.2})
+    with pytest.raises(ValueError, match="unknown key L1_COLOUR"):
+        apply_rig_model(_core.default_params(2), {"L1_COLOUR": 1})
+    keys = config_keys(BatchDecoder())
+    rig_keys = [k for k in keys if k[:1] == "L" and k[1:2].isdigit()] + ["GYRO_NOISE_RAD_S", "ACCEL_NOISE_M_S2",
+                                                                       "MAG_NOISE_UT", "TORQUE_PSD_N2M2S"]
+    apply_rig_model(_core.default_params(2), {k: 0.1 for k in rig_keys})  # every DBC rig key is known here

@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import _core
 from ..capture.session import load_table
-from ..fusion import NODE_METHOD, SENSOR_SETS, make_filter
+from ..fusion import NODE_METHOD, SENSOR_SETS, apply_rig_model, make_filter
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed means and variances of every state but the clones ([q, qd, b_g] and, in the build
@@ -95,7 +95,7 @@ def session_arrays(session: str | Path, chain: list[tuple[int, int]] | None = No
 
 def refuse(session: str | Path, params: dict | None = None, method: str | None = None,
            calibration: list[dict] | None = None, tuning: dict | None = None,
-           chain: list[tuple[int, int]] | None = None) -> Refusion:
+           chain: list[tuple[int, int]] | None = None, rig_model: dict | None = None) -> Refusion:
     import time
 
     t, arr, flags, dt = session_arrays(session, chain)
@@ -103,6 +103,11 @@ def refuse(session: str | Path, params: dict | None = None, method: str | None =
     # Without recorded parameters: the firmware's compiled-in defaults (what an unconfigured
     # fusion node runs), not the simulator's rig.
     p = params or _core.default_params(n)
+    if rig_model is None:
+        man = Path(session) / "manifest.json"
+        rig_model = ((json.loads(man.read_text()).get("rig") or {}).get("rig_model") if man.exists() else None)
+    if rig_model:  # what `linkfuse configure` set on the node, recorded with the capture's --rig
+        p = apply_rig_model(p, rig_model)
     p["sensors"] = {**p["sensors"], **SENSOR_SETS[method or NODE_METHOD]}
     for k, v in (tuning or {}).items():
         p[k] = v
