@@ -30,7 +30,8 @@ METHODS = ("conventional", "dmf", "proposed", "vqf")
 REST_METHODS = ("conventional+rest", "dmf+rest", "proposed+rest", "control:gyro+accel+rest")
 # The ablation beyond the thesis (issue #8): controls, then one addition at a time and together.
 ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+scale", "proposed+rest+arn+scale",
-                    "control:gyro+accel+rest+arn", "conventional+rest+field", "proposed+rest+arn+field")
+                    "control:gyro+accel+rest+arn", "conventional+rest+field", "proposed+rest+arn+field",
+                    "proposed+rest+arn+highg")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
 _SCALE_FILTERS = {2: _core.PlanarEkf2Scale}  # compiled with the gyro scale states (5N)
@@ -96,6 +97,9 @@ for _m in ("dmf", "proposed", "control:gyro+accel"):
 # proposed filter (coupled pair) with it instead of the previous-step reference.
 SENSOR_SETS["conventional+rest+field"] = dict(SENSOR_SETS["conventional+rest"], mag_model="field")
 SENSOR_SETS["proposed+rest+arn+field"] = dict(SENSOR_SETS["proposed+rest+arn"], mag_model="field")
+# With the high-g accelerometer (the sensor set is the same: the filter uses the part when the
+# recording has it); the benchmark runs it on recordings simulated with the part.
+SENSOR_SETS["proposed+rest+arn+highg"] = dict(SENSOR_SETS["proposed+rest+arn"], use_highg=True)
 # What the fusion node runs (firmware/lib/linkfuse_app Node::setupFilter): keep the two in step.
 NODE_METHOD = "proposed+rest+arn"
 
@@ -189,8 +193,13 @@ def run_ekf(raw: RawRecording, rig: RigSpec, suite: SensorSuite, method: str, tu
     n = len(rig.links)
     f = make_filter(p)
     inputs = filter_inputs(raw)
+    kw = {}
+    if getattr(raw, "highg", None) is not None:  # the optional high-g part: fresh unless saturated
+        ok = ((raw.flags & FLAG["highg_present"]) != 0) & ((raw.flags & FLAG["highg_saturated"]) == 0)
+        inputs = (*inputs[:4], inputs[4] | np.where(ok, _core.SAMPLE_HIGHG, 0).astype(np.uint8), inputs[5])
+        kw["highg"] = np.ascontiguousarray(raw.highg, dtype=np.float64)
     t0 = time.perf_counter()
-    out = f.run_batch(*inputs, store_covariance=store_covariance)
+    out = f.run_batch(*inputs, store_covariance=store_covariance, **kw)
     dt = time.perf_counter() - t0
     x = out["x"]
     res = FusionResult(method, raw.t_s, x[:, :n].copy(), x[:, n:2 * n].copy(), out["status"], dt, dict(tuning or {}))

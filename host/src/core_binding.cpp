@@ -6,6 +6,7 @@
 //   out = f.run_batch(gyro, accel, mag_a, mag_b, flags, dt)   # a whole recording in C++
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+#include <nanobind/stl/optional.h>
 #include <nanobind/stl/string.h>
 
 #include <cstring>
@@ -68,7 +69,7 @@ const char* magModelName(MagModel m) {
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
   X(gyro_bias_rw_rad_s_sqrt_s) X(gyro_scale_rw_per_sqrt_s) X(sigma0_gyro_scale) X(scale_hold_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
-  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma) X(field_heading_var_per_m) X(field_heading_rw_rad_sqrt_s)
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma) X(highg_range_m_s2) X(highg_noise_m_s2) X(field_heading_var_per_m) X(field_heading_rw_rad_sqrt_s)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
 
@@ -113,6 +114,7 @@ nb::dict paramsToDict(const Params<N, S>& p) {
   s["estimate_gyro_bias"] = p.sensors.estimate_gyro_bias;
   s["estimate_gyro_scale"] = p.sensors.estimate_gyro_scale;
   s["adaptive_rate_noise"] = p.sensors.adaptive_rate_noise;
+  s["use_highg"] = p.sensors.use_highg;
   s["gyro_scale_base_link"] = p.sensors.gyro_scale_base_link;
   s["clamp_joint_limits"] = p.sensors.clamp_joint_limits;
   s["rest_zeroing"] = p.sensors.rest_zeroing;
@@ -176,6 +178,7 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
     if (s.contains("estimate_gyro_bias")) p.sensors.estimate_gyro_bias = nb::cast<bool>(s["estimate_gyro_bias"]);
     if (s.contains("estimate_gyro_scale")) p.sensors.estimate_gyro_scale = nb::cast<bool>(s["estimate_gyro_scale"]);
     if (s.contains("adaptive_rate_noise")) p.sensors.adaptive_rate_noise = nb::cast<bool>(s["adaptive_rate_noise"]);
+    if (s.contains("use_highg")) p.sensors.use_highg = nb::cast<bool>(s["use_highg"]);
     if (s.contains("gyro_scale_base_link")) p.sensors.gyro_scale_base_link = nb::cast<bool>(s["gyro_scale_base_link"]);
     if (s.contains("clamp_joint_limits")) p.sensors.clamp_joint_limits = nb::cast<bool>(s["clamp_joint_limits"]);
     if (s.contains("rest_zeroing")) p.sensors.rest_zeroing = nb::cast<bool>(s["rest_zeroing"]);
@@ -211,7 +214,8 @@ struct PyFilter {
     if (!ok) throw std::invalid_argument(std::string(name) + " has the wrong shape");
   }
 
-  Sample<N, S> sampleAt(const double* g, const double* a, const double* ma, const double* mb, const uint8_t* fl) {
+  Sample<N, S> sampleAt(const double* g, const double* a, const double* ma, const double* mb, const uint8_t* fl,
+                        const double* hg = nullptr) {
     Sample<N, S> s;
     for (int i = 0; i < N; ++i) {
       for (int c = 0; c < 3; ++c) {
@@ -219,6 +223,7 @@ struct PyFilter {
         s.accel_m_s2[i](c) = S(a[3 * i + c]);
         s.mag_a_uT[i](c) = S(ma[3 * i + c]);
         s.mag_b_uT[i](c) = S(mb[3 * i + c]);
+        s.highg_m_s2[i](c) = hg ? S(hg[3 * i + c]) : S(0);
       }
       s.flags[i] = fl[i];
     }
@@ -239,9 +244,12 @@ struct PyFilter {
   // A whole recording in C++: arrays (T, N, 3), flags (T, N), dt (T,). Returns x (T, D),
   // P diagonal (T, D), status (T,), and, with store_covariance, full P (T, D, D).
   nb::dict runBatch(Arr<const double> g, Arr<const double> a, Arr<const double> ma, Arr<const double> mb,
-                    Arr<const uint8_t> fl, Arr<const double> dt, bool store_covariance, bool store_smoother) {
+                    Arr<const uint8_t> fl, Arr<const double> dt, bool store_covariance, bool store_smoother,
+                    std::optional<Arr<const double>> highg) {
     const size_t T = dt.shape(0);
     const size_t w3[3] = {T, N, 3}, w2[2] = {T, N}, w1[1] = {T};
+    if (highg) checkShape("highg", *highg, 3, w3);
+    const double* hg = highg ? highg->data() : nullptr;
     checkShape("dt", dt, 1, w1);
     checkShape("gyro", g, 3, w3);
     checkShape("accel", a, 3, w3);
@@ -272,7 +280,8 @@ struct PyFilter {
             for (int j = 0; j < D2; ++j)
               phi[(k * D2 + i) * D2 + j] = ekf.predictedThisStep() ? double(ekf.lastTransition()(i, j)) : double(i == j);
         }
-        ekf.update(sampleAt(g.data() + o, a.data() + o, ma.data() + o, mb.data() + o, fl.data() + k * N));
+        ekf.update(sampleAt(g.data() + o, a.data() + o, ma.data() + o, mb.data() + o, fl.data() + k * N,
+                            hg ? hg + o : nullptr));
         for (int i = 0; i < D; ++i) {
           x[k * D + i] = double(ekf.x()(i));
           pd[k * D + i] = double(ekf.P()(i, i));
@@ -351,6 +360,7 @@ struct PyFilter {
     d["gated_accel"] = c.gated[1];
     d["gated_mag"] = c.gated[2];
     d["rate_inflations"] = c.rate_inflations;
+    d["highg_used"] = c.highg_used;
     return d;
   }
 };
@@ -367,7 +377,8 @@ void bindFilter(nb::module_& m, const char* name) {
       .def("step", &PF::step, nb::arg("gyro"), nb::arg("accel"), nb::arg("mag_a"), nb::arg("mag_b"),
            nb::arg("flags"), nb::arg("dt_s"))
       .def("run_batch", &PF::runBatch, nb::arg("gyro"), nb::arg("accel"), nb::arg("mag_a"), nb::arg("mag_b"),
-           nb::arg("flags"), nb::arg("dt_s"), nb::arg("store_covariance") = false, nb::arg("store_smoother") = false)
+           nb::arg("flags"), nb::arg("dt_s"), nb::arg("store_covariance") = false, nb::arg("store_smoother") = false,
+           nb::arg("highg") = nb::none())
       .def("set_mag_reference",
            [](PF& f, int link, double mx, double my, double var) {
              if (link < 0 || link >= N) throw std::invalid_argument("link out of range");
@@ -534,6 +545,7 @@ NB_MODULE(_core, m) {
   bits["predict_failed"] = uint32_t(kStatusPredictFailed);
   bits["mag_ref_captured"] = uint32_t(kStatusMagRefCaptured);
   bits["rate_inflated"] = uint32_t(kStatusRateInflated);
+  bits["highg_used"] = uint32_t(kStatusHighgUsed);
   bits["innovation_gated"] = uint32_t(kStatusInnovationGated);
   bits["rest_collecting"] = uint32_t(kStatusRestCollecting);
   bits["rest_zeroed"] = uint32_t(kStatusRestZeroed);
@@ -542,4 +554,5 @@ NB_MODULE(_core, m) {
   m.attr("SAMPLE_ACCEL") = int(kSampleAccel);
   m.attr("SAMPLE_MAG_A") = int(kSampleMagA);
   m.attr("SAMPLE_MAG_B") = int(kSampleMagB);
+  m.attr("SAMPLE_HIGHG") = int(kSampleHighg);
 }

@@ -128,3 +128,29 @@ def test_arm_scenario_is_smooth_inside_the_joint_limits_and_at_rest_first():
     r = arm_run("nonuniform", seed=0, duration_s=3.0)
     assert r.raw.accel.shape[1] == 2 and len(r.raw.t_s) > 3500
     assert not np.any(r.raw.flags & 1)  # no accelerometer saturation in slow motion
+
+
+def test_optional_highg_accelerometer_is_simulated_without_changing_the_other_sensors():
+    import dataclasses
+
+    from linkfuse.fusion import run_ekf
+    from linkfuse.sim.scenario import sled_run
+    from linkfuse.sim.sensors import FLAG, HighgSpec, simulate_sensors
+
+    r = sled_run(2.1, "uniform", seed=4)
+    suite = dataclasses.replace(r.suite, highg=HighgSpec())
+    raw = simulate_sensors(r.truth, r.field, suite, seed=4)
+    for name in ("accel", "gyro", "mag_a", "mag_b", "mag_bno"):
+        assert np.array_equal(getattr(raw, name), getattr(r.raw, name)), name  # its own random stream
+    assert raw.highg.shape == r.raw.accel.shape
+    assert np.all(raw.flags & FLAG["highg_present"])
+    # where the BNO055 clips at 16 g the high-g part still reads (and agrees with it below 16 g)
+    clipped = (r.raw.flags & FLAG["accel_saturated"]) != 0
+    assert clipped.any()
+    assert np.abs(raw.highg[clipped]).max() > 16 * 9.80665
+    calm = ~clipped & (np.abs(r.raw.accel).max(axis=2) < 50)
+    d = (raw.highg - r.raw.accel)[calm]
+    assert np.sqrt(np.mean(d[:, :2] ** 2)) < 3.0  # within the part's noise + offset (~0.2 g)
+    # the filter takes it in for the saturated samples
+    res = run_ekf(raw, r.rig, suite, "proposed+rest+arn+highg")
+    assert np.any(res.status & __import__("linkfuse._core", fromlist=["STATUS_BITS"]).STATUS_BITS["highg_used"])

@@ -63,14 +63,15 @@ struct LinkWiring {
   TwoWire* wire;
   std::uint8_t bno_address;
   std::int8_t cs_a, cs_b;  // LIS3MDL chip selects, on SPI
+  std::int8_t cs_highg;    // optional ADXL375 chip select on SPI (absent parts are detected at boot)
 };
 
 #if defined(__IMXRT1062__)
 // Teensy 4.1: link 0 on Wire (18/19) and CS 10, 9; link 1 on Wire1 (17/16) and CS 8, 7.
-const LinkWiring kWiring[app::kMaxLocalLinks] = {{&Wire, 0x28, 10, 9}, {&Wire1, 0x28, 8, 7}};
+const LinkWiring kWiring[app::kMaxLocalLinks] = {{&Wire, 0x28, 10, 9, 6}, {&Wire1, 0x28, 8, 7, 5}};
 #else
 // Feather M4 CAN: one I2C bus; the second BNO055 on its alternate address.
-const LinkWiring kWiring[app::kMaxLocalLinks] = {{&Wire, 0x28, 5, 6}, {&Wire, 0x29, 9, 10}};
+const LinkWiring kWiring[app::kMaxLocalLinks] = {{&Wire, 0x28, 5, 6, 11}, {&Wire, 0x29, 9, 10, 12}};
 #endif
 
 class MagChip {
@@ -137,6 +138,52 @@ class MagChip {
   std::uint8_t ctrl_[5] = {};
   bool ok_ = false;
   std::uint32_t last_check_ms_ = 0;
+};
+
+// ADXL375 (+-200 g, datasheet rev. B): SPI mode 3, 5 MHz max; DEVID 0xE5; BW_RATE 0x0F =
+// 3200 Hz output rate (1.6 kHz bandwidth); DATA_FORMAT bits 3:0 = 1011 as the part requires;
+// 49 mg/LSB; data at 0x32..0x37. Optional per link: a part that is not there at boot is simply
+// not reported (no kRawHighgPresent); one that stops answering is counted as an SPI error.
+class HighgChip {
+ public:
+  explicit HighgChip(std::int8_t cs) : cs_(cs), dev_(cs, 5000000, SPI_BITORDER_MSBFIRST, SPI_MODE3, &SPI) {}
+
+  bool begin() {
+    if (cs_ < 0 || !dev_.begin()) return false;
+    std::uint8_t id = 0;
+    present_ = readRegs(0x00, &id, 1) && id == 0xE5 && write8(0x31, 0x0B) && write8(0x2C, 0x0F) && write8(0x2D, 0x08);
+    return present_;
+  }
+  bool present() const { return present_; }
+
+  // False when the part is absent or did not answer.
+  bool read(float out_m_s2[3], bool& saturated, std::uint32_t& errors) {
+    if (!present_) return false;
+    std::uint8_t b[6];
+    if (!readRegs(0x32, b, sizeof b)) {
+      ++errors;
+      return false;
+    }
+    saturated = false;
+    for (int a = 0; a < 3; ++a) {
+      const int raw = std::int16_t(std::uint16_t(b[2 * a]) | (std::uint16_t(b[2 * a + 1]) << 8));
+      saturated = saturated || nearFullScale(raw, kHighgFullScale);
+      out_m_s2[a] = float(raw) * (0.049f * 9.80665f);
+    }
+    return true;
+  }
+
+ private:
+  static constexpr int kHighgFullScale = 4096;  // 200 g / 49 mg
+  bool readRegs(std::uint8_t reg, std::uint8_t* buf, std::size_t n) {
+    const std::uint8_t cmd = std::uint8_t(reg | 0x80 | (n > 1 ? 0x40 : 0));
+    return dev_.write_then_read(&cmd, 1, buf, n);
+  }
+  bool write8(std::uint8_t reg, std::uint8_t v) { return dev_.write(&v, 1, &reg, 1); }
+
+  std::int8_t cs_;
+  Adafruit_SPIDevice dev_;
+  bool present_ = false;
 };
 
 class ImuChip {
@@ -218,7 +265,8 @@ class AdafruitSensors : public app::SensorPort {
  public:
   AdafruitSensors()
       : imu_{{kWiring[0].wire, kWiring[0].bno_address}, {kWiring[1].wire, kWiring[1].bno_address}},
-        mag_{{kWiring[0].cs_a, kWiring[0].cs_b}, {kWiring[1].cs_a, kWiring[1].cs_b}} {}
+        mag_{{kWiring[0].cs_a, kWiring[0].cs_b}, {kWiring[1].cs_a, kWiring[1].cs_b}},
+        highg_{HighgChip(kWiring[0].cs_highg), HighgChip(kWiring[1].cs_highg)} {}
 
   void begin(int links) {
     SPI.begin();
@@ -226,6 +274,7 @@ class AdafruitSensors : public app::SensorPort {
       if (!imu_[l].begin()) ++i2c_errors_;
       for (auto& m : mag_[l])
         if (!m.begin()) ++spi_errors_;
+      highg_[l].begin();  // optional: absent is not an error
     }
   }
 
@@ -251,6 +300,11 @@ class AdafruitSensors : public app::SensorPort {
       if (!fresh) r.flags |= stale[k];
       if (sat) r.flags |= satur[k];
     }
+    bool hsat = false;
+    if (highg_[link].read(r.highg_m_s2, hsat, spi_errors_)) {
+      r.flags |= proto::kRawHighgPresent;
+      if (hsat) r.flags |= proto::kRawHighgSaturated;
+    }
   }
   std::uint32_t i2cErrors() const override { return i2c_errors_; }
   std::uint32_t spiErrors() const override { return spi_errors_; }
@@ -258,6 +312,7 @@ class AdafruitSensors : public app::SensorPort {
  private:
   ImuChip imu_[app::kMaxLocalLinks];
   MagChip mag_[app::kMaxLocalLinks][2];
+  HighgChip highg_[app::kMaxLocalLinks];
   std::uint32_t i2c_errors_ = 0;
   std::uint32_t spi_errors_ = 0;
 };

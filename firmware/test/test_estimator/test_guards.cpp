@@ -217,3 +217,47 @@ TEST_CASE("no heap: every update path of step() runs without operator new") {
   ::operator delete(probe);
   CHECK(heapAllocations() == b2 + 1);
 }
+
+TEST_CASE("a saturated accelerometer is replaced by the high-g part on its mount, with its own noise") {
+  // GIVEN a fast-spinning chain whose BNO055 accelerometers read beyond +-16 g  WHEN a high-g
+  // reading is present  THEN the DMF update runs with it (counted, status bit), its R uses the
+  // high-g noise; without it the accelerometer update is skipped (saturated, counted).
+  auto p = sledRigParams<2, double>();
+  p.sensors = dmfSensorSet();
+  p.sensors.mag_model = MagModel::kNone;
+  p.sensors.clamp_joint_limits = false;
+  PlanarEkf<2, double> with, without;
+  with.setup(p);
+  auto p2 = p;
+  p2.sensors.use_highg = false;
+  without.setup(p2);
+  PlanarEkf<2, double>::StateVec x0 = with.x();
+  x0(2) = 30.0;  // rad/s: 0.25 m * 900 = 225 m/s^2 centripetal, beyond 16 g
+  with.setMean(x0);
+  without.setMean(x0);
+  Sample<2, double> s{};
+  for (int i = 0; i < 2; ++i) {
+    s.gyro_rad_s[i] << 0, 0, 30.0;
+    s.accel_m_s2[i] << -160.0, 0, 9.81;                     // clipped at the BNO055's range
+    s.highg_m_s2[i] << -0.25 * (i + 1) * 900.0, 0.0, 9.81;  // what the high-g part sees
+    s.flags[i] = kSampleGyro | kSampleAccel | kSampleHighg;
+  }
+  with.step(s, 1e-3);
+  without.step(s, 1e-3);
+  CHECK((with.status() & kStatusHighgUsed) != 0);
+  CHECK((with.status() & kStatusAccelUsed) != 0);
+  CHECK(with.counters().highg_used == 2);
+  CHECK((without.status() & kStatusAccelUsed) == 0);
+  CHECK(without.counters().saturated >= 2);
+  // R of the DMF rows follows the high-g noise
+  std::array<Eigen::Vector2d, 2> a{Eigen::Vector2d(1, 0), Eigen::Vector2d(2, 0)};
+  std::array<bool, 2> ok{true, true};
+  ChainCoefficients<2, double> cf;
+  cf.setup(p);
+  Measurement<double, 2, StateLayout<2>::kDim> m;
+  const double var[2] = {4.0, 0.01};
+  REQUIRE(accelMeasurement<2, double>(p, cf, with.x(), a, ok, m, var));
+  CHECK(m.R(0, 0) == doctest::Approx(4.0));
+  CHECK(m.R(1, 1) == doctest::Approx(0.01 + std::cos(with.x()(1)) * std::cos(with.x()(1)) * 4.0 +
+                                     std::sin(with.x()(1)) * std::sin(with.x()(1)) * 4.0));
+}

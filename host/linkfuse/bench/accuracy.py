@@ -38,13 +38,36 @@ LABEL = {"conventional": "conventional (gyro + mag, initial ref.)", "dmf": "DMF 
          "proposed+rest+arn+scale": "proposed + rest + adaptive rate noise + gyro scale states",
          "control:gyro+accel+rest+arn": "control: gyro + DMF + rest + adaptive rate noise, no magnetometer",
          "conventional+rest+field": "gyro + field-state magnetometer + rest",
-         "proposed+rest+arn+field": "DMF + coupled pair, field-state model + rest + adaptive rate noise"}
+         "proposed+rest+arn+field": "DMF + coupled pair, field-state model + rest + adaptive rate noise",
+         "proposed+rest+arn+highg": "proposed + rest + adaptive rate noise + high-g accelerometer"}
 COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple",
          "conventional+rest": "darkgreen", "dmf+rest": "saddlebrown", "proposed+rest": "darkred",
          "control:gyro+accel+rest": "0.4", "control:gyro+rest": "0.7", "proposed+rest+arn": "tab:blue",
          "proposed+rest+scale": "tab:cyan", "proposed+rest+arn+scale": "navy", "control:gyro+accel+rest+arn": "0.55",
-         "conventional+rest+field": "olive", "proposed+rest+arn+field": "magenta"}
+         "conventional+rest+field": "olive", "proposed+rest+arn+field": "magenta", "proposed+rest+arn+highg": "teal"}
 TUNING_SEEDS = (1000, 1001)
+
+
+def with_highg(r):
+    """The same simulated run with the optional high-g accelerometer on every link (its own random
+    stream: every other sensor reads exactly as in r)."""
+    import dataclasses
+
+    from ..sim.scenario import SledRun
+    from ..sim.sensors import HighgSpec, simulate_sensors
+
+    suite = dataclasses.replace(r.suite, highg=HighgSpec())
+    raw = simulate_sensors(r.truth, r.field, suite, seed=r.seed)
+    return SledRun(r.v_target, r.field_name, r.seed, r.truth, raw, r.rig, suite, r.field)
+
+
+def _for(method: str, r, cache: dict):
+    if not method.endswith("+highg"):
+        return r
+    hit = cache.get(id(r))
+    if hit is None or hit[0] is not r:  # keyed by identity (and kept alive with the run)
+        hit = cache[id(r)] = (r, with_highg(r))
+    return hit[1]
 
 
 def _progress(msg: str) -> None:
@@ -58,8 +81,9 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
     _progress(f"tuning each method on its own grid (1.83 m/s, both fields, seeds {TUNING_SEEDS})")
     tuning_runs = [sled_run(1.83, f, seed=s) for f in fields for s in TUNING_SEEDS]
     tuned = {}
+    hg_cache: dict = {}
     for m in METHODS:
-        best, err = tune(m, tuning_runs)
+        best, err = tune(m, [_for(m, r, hg_cache) for r in tuning_runs])
         tuned[m] = best
         _progress(f"  {m:<13} {json.dumps(best)}  (tuning RMSE {err:.2f} deg)")
     rows = []
@@ -74,7 +98,8 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
                 r = sled_run(v, fld, seed=seed)
                 _progress(f"[{k}/{total}] {fld} {v} m/s seed {seed}: collision {r.truth.v_collision:.3f} m/s")
                 for m in METHODS:
-                    res = run_method(m, r.raw, r.rig, r.suite, tuned[m])
+                    rm = _for(m, r, hg_cache)
+                    res = run_method(m, rm.raw, rm.rig, rm.suite, tuned[m])
                     e = joint_rmse_deg(res, r.raw, r.truth.t_release)
                     rows.append(dict(method=m, field=fld, speed=v, seed=seed, rmse_q1_deg=e[0], rmse_q2_deg=e[1],
                                      max_err_q1_deg=float(np.max(np.abs(np.degrees(res.q[:, 0] - r.raw.truth_q[:, 0])))),
@@ -132,8 +157,10 @@ def _long_runs(long_s: float, fields, tuned) -> list[dict]:
             _progress(f"long run: {_long_title(kind, long_s)}, {fld} field")
             r = _long_run(kind, fld, long_s)
             t_end = float(r.raw.t_s[-1])
+            cache: dict = {}
             for m in METHODS:
-                res = run_method(m, r.raw, r.rig, r.suite, tuned[m])
+                rm = _for(m, r, cache)
+                res = run_method(m, rm.raw, rm.rig, rm.suite, tuned[m])
                 e = joint_rmse_deg(res, r.raw, r.truth.t_release)
                 late = joint_rmse_deg(res, r.raw, t_end - 5.0)
                 out.append(dict(scenario=kind, method=m, field=fld, rmse_q1_deg=e[0], rmse_q2_deg=e[1],

@@ -76,11 +76,23 @@ class BnoMagSpec:  # BNO055 magnetometer (BMM150 core)
 
 
 @dataclass
+class HighgSpec:  # optional high-g accelerometer per link, ADXL375 (datasheet rev. B)
+    range_m_s2: float = 200 * G                # +-200 g
+    lsb_m_s2: float = 0.049 * G                # 20.5 LSB/g typ. (49 mg/LSB)
+    bandwidth_hz: float = 1000.0               # bandwidth up to 1 kHz (ODR 3200 Hz)
+    noise_density_m_s2_rtHz: float = 5e-3 * G  # assumption: ~5 mg/sqrt(Hz); not verified here
+    offset_sigma_m_s2: float = 0.2 * G         # assumption: 0 g offset a few hundred mg
+    scale_sigma: float = 0.035                 # 18.4-22.6 LSB/g min-max (+-10 %), taken as 3 sigma
+    cross_axis_sigma: float = 0.01             # assumption
+
+
+@dataclass
 class SensorSuite:
     accel: AccelSpec = field(default_factory=AccelSpec)
     gyro: GyroSpec = field(default_factory=GyroSpec)
     mag: MagSpec = field(default_factory=MagSpec)
     bno_mag: BnoMagSpec = field(default_factory=BnoMagSpec)
+    highg: HighgSpec | None = None          # optional; on the IMU's mount, its own (independent) errors
     imu_rate_hz: float = 1000.0
     jitter_us: float = 5.0                  # assumption: timer-driven sampling, sample-instant jitter
     mount_misalignment_deg: float = 0.5     # assumption: mounting tolerance of each chip on its link
@@ -90,7 +102,7 @@ class SensorSuite:
 
 
 # Protocol LSBs (shared/linkfuse.dbc): what the node can transmit.
-PROTO_LSB = dict(accel=0.01, gyro=DEG / 16, mag_bno=1 / 16, mag_a=0.05, mag_b=0.05)
+PROTO_LSB = dict(accel=0.01, gyro=DEG / 16, mag_bno=1 / 16, mag_a=0.05, mag_b=0.05, highg=0.48052585)
 
 
 def _rz(a: float) -> np.ndarray:
@@ -180,6 +192,7 @@ class RawRecording:
     truth_s: np.ndarray
     sensors: list[LinkSensorTruth]
     calibration: list[dict]  # the pre-run calibration a lab would have: per link, per chip
+    highg: np.ndarray | None = None  # (T, N, 3) when the suite has a high-g accelerometer
 
     @property
     def t_s(self) -> np.ndarray:
@@ -223,6 +236,7 @@ def simulate_sensors(truth: RigTruth, field_model: FieldModel, suite: SensorSuit
 
     out = {k: np.zeros((T, n, 3)) for k in ("accel", "gyro", "mag_bno", "mag_a", "mag_b")}
     flags = np.zeros((T, n), dtype=np.int64)
+    highg = np.zeros((T, n, 3)) if suite.highg is not None else None
     sensors, calib = [], []
     acc, gyr, mag, bno = suite.accel, suite.gyro, suite.mag, suite.bno_mag
     th = truth.theta
@@ -248,6 +262,14 @@ def simulate_sensors(truth: RigTruth, field_model: FieldModel, suite: SensorSuit
             rng, f_link, R_imu, acc.offset_sigma_m_s2, acc.scale_sigma, acc.cross_axis_sigma, acc.bandwidth_hz,
             acc.noise_density_m_s2_rtHz, acc.range_m_s2, acc.lsb_m_s2, PROTO_LSB["accel"], fs, sample, T)
         flags[:, i] |= np.where(sat, FLAG["accel_saturated"], 0)
+        if suite.highg is not None:
+            # its own random stream, so adding the part leaves every other sensor's draws unchanged
+            hg = suite.highg
+            rng_h = np.random.default_rng([seed, 375, i])
+            _, highg[:, i], hsat = _inertial_channel(
+                rng_h, f_link, R_imu, hg.offset_sigma_m_s2, hg.scale_sigma, hg.cross_axis_sigma, hg.bandwidth_hz,
+                hg.noise_density_m_s2_rtHz, hg.range_m_s2, hg.lsb_m_s2, PROTO_LSB["highg"], fs, sample, T)
+            flags[:, i] |= FLAG["highg_present"] | np.where(hsat, FLAG["highg_saturated"], 0)
         g_off, out["gyro"][:, i], gsat = _inertial_channel(
             rng, w_link, R_imu, gyr.offset_sigma_rad_s, gyr.scale_sigma, gyr.cross_axis_sigma, gyr.bandwidth_hz,
             gyr.noise_density_rad_s_rtHz, gyr.range_rad_s, gyr.lsb_rad_s, PROTO_LSB["gyro"], fs, sample, T)
@@ -301,7 +323,8 @@ def simulate_sensors(truth: RigTruth, field_model: FieldModel, suite: SensorSuit
     tq = np.stack([np.interp(t_nom, truth.t, truth.q[:, i]) for i in range(n)], axis=1)
     tqd = np.stack([np.interp(t_nom, truth.t, truth.qd[:, i]) for i in range(n)], axis=1)
     return RawRecording(sample_time_us=np.round(t_nom * 1e6).astype(np.int64), flags=flags, truth_q=tq, truth_qd=tqd,
-                        truth_s=np.interp(t_nom, truth.t, truth.s), sensors=sensors, calibration=calib, **out)
+                        truth_s=np.interp(t_nom, truth.t, truth.s), sensors=sensors, calibration=calib, highg=highg,
+                        **out)
 
 
 def apply_calibration(z: np.ndarray, cal: dict) -> np.ndarray:

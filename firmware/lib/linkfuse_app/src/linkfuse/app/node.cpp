@@ -278,12 +278,14 @@ void Node::feedFusion(int i, const proto::RawSample& s) {
     pending_.accel_m_s2[i](a) = s.accel_m_s2[a];
     pending_.mag_a_uT[i](a) = s.mag_a_uT[a];
     pending_.mag_b_uT[i](a) = s.mag_b_uT[a];
+    pending_.highg_m_s2[i](a) = s.highg_m_s2[a];
   }
   std::uint8_t fl = 0;
   if (!(s.flags & (proto::kRawGyroSaturated | proto::kRawFaultBno))) fl |= est::kSampleGyro;
   if (!(s.flags & (proto::kRawAccelSaturated | proto::kRawFaultBno))) fl |= est::kSampleAccel;
   if (!(s.flags & (proto::kRawMagAStale | proto::kRawFaultMagA | proto::kRawMagASaturated))) fl |= est::kSampleMagA;
   if (!(s.flags & (proto::kRawMagBStale | proto::kRawFaultMagB | proto::kRawMagBSaturated))) fl |= est::kSampleMagB;
+  if ((s.flags & proto::kRawHighgPresent) && !(s.flags & proto::kRawHighgSaturated)) fl |= est::kSampleHighg;
   pending_.flags[i] = fl;
   have_[i] = true;
   bool all = true;
@@ -340,6 +342,7 @@ void Node::tick(std::uint32_t local_us) {
       s.mag_bno_uT[a] = r.mag_bno_uT[a];
       s.mag_a_uT[a] = r.mag_a_uT[a];
       s.mag_b_uT[a] = r.mag_b_uT[a];
+      s.highg_m_s2[a] = r.highg_m_s2[a];
     }
     CanFrame frames[7];
     const int n = cfg_.fd ? (proto::packRawFd(s, cfg_.node_id, std::uint8_t(l), frames[0]) ? 1 : 0)

@@ -73,6 +73,7 @@ struct SensorReading {
   float mag_bno_uT[3] = {};
   float mag_a_uT[3] = {};
   float mag_b_uT[3] = {};
+  float highg_m_s2[3] = {};  // optional high-g accelerometer (flag kRawHighgPresent)
   std::uint16_t flags = 0;  // proto::RawFlags: stale, saturated, fault bits
 };
 

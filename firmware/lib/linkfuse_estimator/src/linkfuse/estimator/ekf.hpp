@@ -41,6 +41,7 @@ enum StatusBits : std::uint32_t {
   kStatusRestCollecting = 1u << 14,  // rest phase: averaging the sensors (no accelerometer update)
   kStatusRestZeroed = 1u << 15,      // rest phase ended this step: biases, offsets, pose set
   kStatusRateInflated = 1u << 16,    // adaptive rate noise raised a rate variance (not in STATE's 16 bits)
+  kStatusHighgUsed = 1u << 17,       // a high-g reading stood in for a saturated accelerometer
 };
 
 // What the rest phase estimated (reported once it is done).
@@ -71,6 +72,7 @@ struct Counters {
   std::uint32_t bad_dt = 0;
   std::uint32_t gated[3] = {0, 0, 0};  // innovation-gate rejections: gyro, accel, mag
   std::uint32_t rate_inflations = 0;   // adaptive rate noise: rows inflated
+  std::uint32_t highg_used = 0;        // link-samples where the high-g accelerometer stood in
 };
 
 enum class UpdateKind : unsigned char { kGyro = 0, kAccel, kMag, kCount };
@@ -80,7 +82,7 @@ template <int N, typename S>
 struct Coefficients {
   ChainCoefficients<N, S> chain;
   S mag_var_a_uT2 = S(0), mag_var_b_uT2 = S(0), mag_ref_var_uT2 = S(0);
-  S gyro_sat_rad_s = S(0), accel_sat_m_s2 = S(0);
+  S gyro_sat_rad_s = S(0), accel_sat_m_s2 = S(0), highg_sat_m_s2 = S(0);
   Mat2<S> R_link_mag_a[N];  // in-plane blocks of the magnetometer mountings
 };
 
@@ -110,6 +112,7 @@ class PlanarEkf {
     coeffs_.mag_ref_var_uT2 = params_.mag_ref_noise_uT * params_.mag_ref_noise_uT;
     coeffs_.gyro_sat_rad_s = params_.gyro_range_rad_s * (S(1) - params_.saturation_margin);
     coeffs_.accel_sat_m_s2 = params_.accel_range_m_s2 * (S(1) - params_.saturation_margin);
+    coeffs_.highg_sat_m_s2 = params_.highg_range_m_s2 * (S(1) - params_.saturation_margin);
     for (int i = 0; i < N; ++i)
       coeffs_.R_link_mag_a[i] = params_.mag_a[i].R_link_sensor.template block<2, 2>(0, 0);
     counters_ = Counters{};
@@ -118,6 +121,8 @@ class PlanarEkf {
     for (int i = 0; i < N; ++i) {
       rest_sum_gyro_[i] = S(0);
       rest_sum_accel_[i].setZero();
+      rest_sum_highg_[i].setZero();
+      rest_highg_count_[i] = 0;
       rest_sum_mag_[i].setZero();
       rest_mag_count_[i] = 0;
     }
@@ -237,20 +242,34 @@ class PlanarEkf {
     std::array<bool, N> gyro_ok{}, accel_ok{};
     Vec<S, N> gyro_z = Vec<S, N>::Zero();
     std::array<Vec2<S>, N> accel_xy{};
+    S accel_var[N];
+    bool any_highg = false;
     for (int i = 0; i < N; ++i) {
       const Mat3<S>& r = params_.imu[i].R_link_sensor;
       gyro_ok[i] = usable(s.flags[i] & kSampleGyro, s.gyro_rad_s[i], coeffs_.gyro_sat_rad_s);
       accel_ok[i] = usable(s.flags[i] & kSampleAccel, s.accel_m_s2[i], coeffs_.accel_sat_m_s2);
+      accel_var[i] = sq(params_.accel_noise_m_s2);
       if (gyro_ok[i]) gyro_z(i) = r.row(2).dot(s.gyro_rad_s[i]);
-      if (accel_ok[i]) accel_xy[i] = (r * s.accel_m_s2[i]).template head<2>() - params_.accel_offset_link_m_s2[i];
+      if (accel_ok[i]) {
+        accel_xy[i] = (r * s.accel_m_s2[i]).template head<2>() - params_.accel_offset_link_m_s2[i];
+      } else if (ss.use_highg && (s.flags[i] & kSampleHighg) &&
+                 usable(true, s.highg_m_s2[i], coeffs_.highg_sat_m_s2)) {
+        // the BNO055 saturated (or is missing): the high-g part on the same mount stands in
+        accel_xy[i] = (r * s.highg_m_s2[i]).template head<2>() - params_.highg_offset_link_m_s2[i];
+        accel_var[i] = sq(params_.highg_noise_m_s2);
+        accel_ok[i] = true;
+        any_highg = true;
+        ++counters_.highg_used;
+      }
     }
+    if (any_highg) status_ |= kStatusHighgUsed;
     if (ss.gyro && any(gyro_ok)) {
       gyroMeasurement<N, S>(params_, x_, gyro_z, gyro_ok, meas_n_);
       if (ss.adaptive_rate_noise) inflateRatesFor(meas_n_);
       if (fuse<N>(meas_n_, UpdateKind::kGyro)) status_ |= kStatusGyroUsed;
     }
     if (ss.accel && any(accel_ok) && !collecting) {
-      if (accelMeasurement<N, S>(params_, coeffs_.chain, x_, accel_xy, accel_ok, meas_n_)) {
+      if (accelMeasurement<N, S>(params_, coeffs_.chain, x_, accel_xy, accel_ok, meas_n_, accel_var)) {
         if (fuse<N>(meas_n_, UpdateKind::kAccel)) status_ |= kStatusAccelUsed;
       } else {
         status_ |= kStatusUpdateRejected;
@@ -543,6 +562,10 @@ class PlanarEkf {
         const Mat3<S>& r = params_.imu[i].R_link_sensor;
         rest_sum_gyro_[i] += r.row(2).dot(s.gyro_rad_s[i]);
         rest_sum_accel_[i] += (r * s.accel_m_s2[i]).template head<2>();
+        if ((s.flags[i] & kSampleHighg) && allFinite(s.highg_m_s2[i])) {
+          rest_sum_highg_[i] += (r * s.highg_m_s2[i]).template head<2>();
+          ++rest_highg_count_[i];
+        }
         Vec2<S> z;
         S var;
         if (magReading(s, i, z, var)) {
@@ -567,6 +590,7 @@ class PlanarEkf {
     for (int i = 0; i < N; ++i) {
       rest_.gyro_bias_rad_s[i] = rest_sum_gyro_[i] / n;
       rest_.accel_offset_link_m_s2[i] = rest_sum_accel_[i] / n;
+      if (rest_highg_count_[i] > 0) params_.highg_offset_link_m_s2[i] = rest_sum_highg_[i] / S(rest_highg_count_[i]);
       params_.accel_offset_link_m_s2[i] = rest_.accel_offset_link_m_s2[i];
       if (params_.sensors.estimate_gyro_bias)
         setGyroBias(i, rest_.gyro_bias_rad_s[i], sq(params_.gyro_noise_rad_s) / n + sq(params_.gyro_bias_rw_rad_s_sqrt_s));
@@ -642,6 +666,8 @@ class PlanarEkf {
   RestEstimate<N, S> rest_{};
   S rest_sum_gyro_[N] = {};
   Vec2<S> rest_sum_accel_[N] = {};
+  Vec2<S> rest_sum_highg_[N] = {};
+  int rest_highg_count_[N] = {};
   Vec2<S> rest_sum_mag_[N] = {};
   int rest_mag_count_[N] = {};
   std::uint32_t status_ = 0;

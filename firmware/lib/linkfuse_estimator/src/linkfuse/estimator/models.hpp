@@ -22,6 +22,7 @@ enum SampleFlags : std::uint8_t {
   kSampleAccel = 1u << 1,
   kSampleMagA = 1u << 2,   // a fresh reading of magnetometer A (or the single one)
   kSampleMagB = 1u << 3,   // a fresh reading of magnetometer B
+  kSampleHighg = 1u << 4,  // a fresh reading of the optional high-g accelerometer (same mount as the IMU)
 };
 
 // One tick of raw data for all links, each vector in its sensor's own axes.
@@ -31,6 +32,7 @@ struct Sample {
   std::array<Vec3<S>, N> accel_m_s2{};
   std::array<Vec3<S>, N> mag_a_uT{};
   std::array<Vec3<S>, N> mag_b_uT{};
+  std::array<Vec3<S>, N> highg_m_s2{};
   std::array<std::uint8_t, N> flags{};
 };
 
@@ -111,14 +113,15 @@ inline void addProjectedAccel(const Params<N, S>& p, int k, const Vec2<S>& pos_l
 // dependence on angular acceleration; otherwise alpha comes from the process model and its
 // Jacobian from the dynamics Jacobian. The pseudo-measurement depends on the state through q_i,
 // so H = dh/dx - dpseudo/dx, and its noise G v (G = dpseudo/da) correlates rows i-1 and i:
-// R = sigma_a^2 G G^T, built in full. ω's sign is not observable here (H -> 0 as ω -> 0).
-// Returns false if the dynamics could not be evaluated.
+// R = G diag(sigma_k^2) G^T, built in full (sigma_k: the accelerometer IMU k's reading came
+// from: the BNO055's, or the high-g part's when the BNO055 saturated). ω's sign is not
+// observable here (H -> 0 as ω -> 0). Returns false if the dynamics could not be evaluated.
 template <int N, typename S, int D>
 inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S>& cf,
                              const Vec<S, D>& x,
                              const std::array<Vec2<S>, N>& a_link_m_s2,
                              const std::array<bool, N>& imu_ok,
-                             Measurement<S, N, D>& m) {
+                             Measurement<S, N, D>& m, const S* var_per_imu = nullptr) {
   using L = LayoutOfDim<N, D>;
   const Vec<S, N> q = x.template segment<N>(L::kAngle);
   const Vec<S, N> qd = x.template segment<N>(L::kRate);
@@ -182,7 +185,9 @@ inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S
       m.H(i, L::rate(k)) += dqd(k);
     }
   }
-  m.R = var * (g * g.transpose());
+  Vec<S, 2 * N> w;
+  for (int k = 0; k < N; ++k) w(2 * k) = w(2 * k + 1) = var_per_imu ? var_per_imu[k] : var;
+  m.R = g * w.asDiagonal() * g.transpose();
   for (int i = 0; i < N; ++i) {
     if (row_ok[i]) continue;
     m.R.row(i).setZero();

@@ -64,6 +64,9 @@ struct SensorSet {
   // is raised until the innovation is within that bound, so the jump goes into the rates and not
   // into the scale or bias states (which a linearisation around the wrong rate would blame).
   bool adaptive_rate_noise = false;
+  // Optional high-g accelerometer per link (e.g. ADXL375, +-200 g), on the IMU's mount: used in
+  // the DMF update for a link whose BNO055 accelerometer is saturated (or missing).
+  bool use_highg = true;
   bool clamp_joint_limits = true;
   // Rest-phase zeroing: before the first motion the rig rests on its stops; the filter averages
   // every sensor there, then (at the first motion) sets the gyro biases, the accelerometers'
@@ -76,6 +79,7 @@ template <int N, typename S>
 struct Params {
   Params() {
     for (auto& v : accel_offset_link_m_s2) v.setZero();  // Eigen does not zero-initialise
+    for (auto& v : highg_offset_link_m_s2) v.setZero();
   }
   std::array<LinkParams<S>, N> links{};
   std::array<SensorMount<S>, N> imu{};    // accelerometer + gyroscope (BNO055)
@@ -99,6 +103,11 @@ struct Params {
   S gyro_range_rad_s = S(2000.0 * M_PI / 180.0);
   S accel_range_m_s2 = S(16.0 * 9.80665);
   S saturation_margin = S(0.02);
+  // High-g accelerometer (ADXL375 datasheet rev. B: +-200 g, 20.5 LSB/g typ., bandwidth up to
+  // 1 kHz). Per-sample noise: assumption ~5 mg/sqrt(Hz) over 1 kHz (~0.2 g), not a datasheet
+  // figure we could verify here; set it from a static test of the part.
+  S highg_range_m_s2 = S(200.0 * 9.80665);
+  S highg_noise_m_s2 = S(2.0);
 
   // Process noise. The model cannot know the stopper impact or the joint-stop hits, so the
   // torque noise w (continuous, white) must cover them. PSD in (N m)^2 s per joint.
@@ -150,6 +159,9 @@ struct Params {
   // Accelerometer in-plane offsets (link frame), subtracted from every reading; the rest phase
   // writes its estimate here.
   std::array<Vec2<S>, N> accel_offset_link_m_s2{};
+  // The high-g accelerometer's in-plane offsets (link frame); the rest phase writes its estimate
+  // here when the part reports during the rest.
+  std::array<Vec2<S>, N> highg_offset_link_m_s2{};
 
   // Divergence guard: any state variance above this (or non-finite) resets the filter.
   S max_variance = S(1e6);
