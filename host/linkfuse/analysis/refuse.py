@@ -74,7 +74,7 @@ def session_arrays(session: str | Path, chain: list[tuple[int, int]] | None = No
     for p in per[1:]:
         common = np.intersect1d(common, p["sample_time_us"])
     n, T = len(chain), len(common)
-    arrays = {k: np.zeros((T, n, 3)) for k in ("gyro", "accel", "mag_a", "mag_b")}
+    arrays = {k: np.zeros((T, n, 3)) for k in ("gyro", "accel", "mag_a", "mag_b", "highg")}
     flags = np.zeros((T, n), dtype=np.uint8)
     for i, p in enumerate(per):
         idx = np.searchsorted(p["sample_time_us"], common)
@@ -85,8 +85,10 @@ def session_arrays(session: str | Path, chain: list[tuple[int, int]] | None = No
         fl |= np.where(p["mag_b_stale"][idx] != 0, 0, _core.SAMPLE_MAG_B).astype(np.uint8)
         fl &= ~np.where(p["accel_saturated"][idx] != 0, _core.SAMPLE_ACCEL, 0).astype(np.uint8)
         fl &= ~np.where(p["gyro_saturated"][idx] != 0, _core.SAMPLE_GYRO, 0).astype(np.uint8)
+        hg_ok = (p["highg_present"][idx] != 0) & (p["highg_saturated"][idx] == 0)  # as the node does
+        fl |= np.where(hg_ok, _core.SAMPLE_HIGHG, 0).astype(np.uint8)
         flags[:, i] = fl
-        for name in ("mag_a", "mag_b"):
+        for name in ("mag_a", "mag_b", "highg"):
             arrays[name][:, i] = np.nan_to_num(arrays[name][:, i])
     c64 = common.astype(np.int64)
     dt = np.diff(c64, prepend=c64[0] - 1000) * 1e-6
@@ -121,7 +123,7 @@ def refuse(session: str | Path, params: dict | None = None, method: str | None =
     t0 = time.perf_counter()
     out = f.run_batch(np.ascontiguousarray(arr["gyro"]), np.ascontiguousarray(arr["accel"]),
                       np.ascontiguousarray(arr["mag_a"]), np.ascontiguousarray(arr["mag_b"]), flags, dt,
-                      store_smoother=True)
+                      store_smoother=True, highg=np.ascontiguousarray(arr["highg"]))
     t1 = time.perf_counter()
     xs, _ = rts_smooth(out, n)
     t2 = time.perf_counter()
