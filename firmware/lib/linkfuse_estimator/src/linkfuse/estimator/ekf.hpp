@@ -452,21 +452,10 @@ class PlanarEkf {
       status_ |= kStatusMagSkipped | kStatusMagRefCaptured;
       return;
     }
-    if (model == MagModel::kFieldState) return updateFieldState(i, z, var);
-    // Disturbance gate on the field norm.
-    const S ref_norm = ref.z_uT.norm();
-    const bool disturbed =
-        ref_norm > S(0) && std::fabs(z.norm() - ref_norm) > params_.mag_norm_tolerance * ref_norm;
+    bool disturbed = false;
     S var_used = var;
-    if (disturbed) {
-      status_ |= kStatusMagDisturbed;
-      ++counters_.mag_gated;
-      if (params_.mag_gate_action == GateAction::kSkip) {
-        status_ |= kStatusMagSkipped;
-        return;  // previous-step: keep the old reference and clone
-      }
-      var_used *= params_.mag_gate_inflation;
-    }
+    if (!normGate(ref, z, disturbed, var_used)) return;  // previous-step: keep the old reference and clone
+    if (model == MagModel::kFieldState) return updateFieldState(i, z, var_used, disturbed);
     magMeasurement<N, S>(x_, i, model, z, var_used, ref.z_uT,
                          disturbed ? ref.var_uT2 * params_.mag_gate_inflation : ref.var_uT2,
                          meas_2_);
@@ -476,25 +465,28 @@ class PlanarEkf {
 
   // Field state: heading update, then the norm reference follows the reading (the field's
   // magnitude changes over space too; the gate catches only a sudden jump).
-  void updateFieldState(int i, const Vec2<S>& z, S var) {
-    MagReference<N, S>& ref = mag_ref_[i];
-    const S ref_norm = ref.z_uT.norm();
-    const bool disturbed =
-        ref_norm > S(0) && std::fabs(z.norm() - ref_norm) > params_.mag_norm_tolerance * ref_norm;
-    S var_used = var;
-    if (disturbed) {
-      status_ |= kStatusMagDisturbed;
-      ++counters_.mag_gated;
-      if (params_.mag_gate_action == GateAction::kSkip) {
-        status_ |= kStatusMagSkipped;
-        return;
-      }
-      var_used *= params_.mag_gate_inflation;
-    }
+  void updateFieldState(int i, const Vec2<S>& z, S var_used, bool disturbed) {
     Measurement<S, 1, kDim> m;
     if (!magHeadingMeasurement<N, S>(x_, i, z, var_used, m)) return;
     if (fuse<1>(m, UpdateKind::kMag)) status_ |= kStatusMagUsed;
-    if (!disturbed) ref.z_uT = z;
+    if (!disturbed) mag_ref_[i].z_uT = z;
+  }
+
+  // Disturbance gate on the field norm (|z| against the reference's norm, the same in any frame):
+  // a disturbed reading is flagged and counted, and then skipped (returns false) or taken with
+  // its variance inflated.
+  bool normGate(const MagReference<N, S>& ref, const Vec2<S>& z, bool& disturbed, S& var_used) {
+    const S ref_norm = ref.z_uT.norm();
+    disturbed = ref_norm > S(0) && std::fabs(z.norm() - ref_norm) > params_.mag_norm_tolerance * ref_norm;
+    if (!disturbed) return true;
+    status_ |= kStatusMagDisturbed;
+    ++counters_.mag_gated;
+    if (params_.mag_gate_action == GateAction::kSkip) {
+      status_ |= kStatusMagSkipped;
+      return false;
+    }
+    var_used *= params_.mag_gate_inflation;
+    return true;
   }
 
   // Field state: the heading variance grows with the distance each magnetometer travels (its
