@@ -58,11 +58,6 @@ class ClassicCan : public app::CanPort {
   std::uint32_t busOffCount() const override { return g_bus_off_count; }
 };
 
-class Micros : public app::Clock {
- public:
-  std::uint32_t micros() override { return ::micros(); }
-};
-
 class Flash : public app::Storage {
  public:
   bool load(app::NodeConfig& c) override { return g_flash.read().unpack(c); }
@@ -74,10 +69,7 @@ class Flash : public app::Storage {
 };
 
 ClassicCan g_can_port;
-Micros g_clock;
 Flash g_storage;
-volatile std::uint32_t g_tick_us = 0;
-volatile std::uint32_t g_ticks = 0;
 
 }  // namespace
 
@@ -89,7 +81,6 @@ void begin() {
 }
 
 app::CanPort& can() { return g_can_port; }
-app::Clock& clock() { return g_clock; }
 app::Storage& storage() { return g_storage; }
 
 void configureCan(const app::NodeConfig& c) {
@@ -131,15 +122,6 @@ void startSampleTimer(std::uint32_t rate_hz) {
   }
 }
 
-bool takeTick(std::uint32_t& local_us, std::uint32_t& ticks) {
-  noInterrupts();
-  ticks = g_ticks;
-  local_us = g_tick_us;
-  g_ticks = 0;
-  interrupts();
-  return ticks > 0;
-}
-
 void watchdogBegin(std::uint32_t timeout_ms) { Watchdog.enable(int(timeout_ms)); }
 void watchdogFeed() { Watchdog.reset(); }
 
@@ -156,13 +138,6 @@ void reboot() {
   NVIC_SystemReset();
   for (;;) {
   }
-}
-
-std::uint32_t millisNow() { return millis(); }
-
-void tickInterrupt() {
-  g_tick_us = ::micros();
-  ++g_ticks;
 }
 
 }  // namespace linkfuse::platform

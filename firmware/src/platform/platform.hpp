@@ -39,8 +39,9 @@ void configureCan(const app::NodeConfig& c);
 // Re-arms a bus-off controller that did not recover on its own, flushes the software TX queue.
 void serviceCan();
 
-// Sample timer: a hardware timer interrupt latches micros() at every tick.
+// Sample timer: a hardware timer interrupt calls tickInterrupt(), which latches micros().
 void startSampleTimer(std::uint32_t rate_hz);
+void tickInterrupt();
 // The newest latched tick since the last call: its local time and how many ticks were latched
 // in all (more than one: the loop was late and missed some). False when no tick is pending.
 bool takeTick(std::uint32_t& local_us, std::uint32_t& ticks);

@@ -83,11 +83,6 @@ class FdCan : public app::CanPort {
   std::uint32_t busOffCount() const override { return g_bus_off_count; }
 };
 
-class Micros : public app::Clock {
- public:
-  std::uint32_t micros() override { return ::micros(); }
-};
-
 class Eeprom : public app::Storage {
  public:
   bool load(app::NodeConfig& c) override {
@@ -106,23 +101,14 @@ class Eeprom : public app::Storage {
 };
 
 FdCan g_can_port;
-Micros g_clock;
 Eeprom g_storage;
 IntervalTimer g_timer;
-volatile std::uint32_t g_tick_us = 0;
-volatile std::uint32_t g_ticks = 0;
-
-void onTimer() {
-  g_tick_us = ::micros();
-  ++g_ticks;
-}
 
 }  // namespace
 
 void begin() {}
 
 app::CanPort& can() { return g_can_port; }
-app::Clock& clock() { return g_clock; }
 app::Storage& storage() { return g_storage; }
 
 void configureCan(const app::NodeConfig& c) { startCan(c); }
@@ -147,16 +133,7 @@ void serviceCan() {
 void startSampleTimer(std::uint32_t rate_hz) {
   g_timer.end();
   g_timer.priority(32);  // above USB and CAN: the tick time is latched when it happens
-  g_timer.begin(onTimer, 1000000.0f / float(rate_hz));
-}
-
-bool takeTick(std::uint32_t& local_us, std::uint32_t& ticks) {
-  noInterrupts();
-  ticks = g_ticks;
-  local_us = g_tick_us;
-  g_ticks = 0;
-  interrupts();
-  return ticks > 0;
+  g_timer.begin(tickInterrupt, 1000000.0f / float(rate_hz));
 }
 
 void watchdogBegin(std::uint32_t timeout_ms) {
@@ -189,8 +166,6 @@ void reboot() {
   for (;;) {
   }
 }
-
-std::uint32_t millisNow() { return millis(); }
 
 }  // namespace linkfuse::platform
 #endif
