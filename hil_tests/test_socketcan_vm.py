@@ -24,6 +24,24 @@ ROOT = Path(__file__).resolve().parents[1]
 VCAN_VM = ROOT.parent / "shared" / "tools" / "vcan-vm"
 
 
+def _vm(work: Path, script: str, timeout_s: int = 420):
+    """Runs script (as run.py in work) with the project's Python inside the vcan VM; skips when
+    no VM can start here."""
+    (work / "run.py").write_text(script)
+    # The guest hides the host's /tmp, /run and /var/tmp: a checkout (and its venv) there must be
+    # shown explicitly.
+    hidden = ("/tmp/", "/run/", "/var/tmp/")
+    extra = ["--rw", str(ROOT)] if str(ROOT).startswith(hidden) else []
+    venv = Path(sys.prefix).resolve()
+    if str(venv).startswith(hidden) and ROOT not in venv.parents:
+        extra += ["--ro", str(venv)]
+    r = subprocess.run([str(VCAN_VM), *extra, "--workdir", str(work), "--timeout", str(timeout_s), "--",
+                        sys.executable, "run.py"], capture_output=True, text=True, timeout=timeout_s + 180)
+    if r.returncode != 0 and "kvm" not in r.stderr.lower() and "qemu" in r.stderr.lower() and "not found" in r.stderr.lower():
+        pytest.skip(f"vcan-vm could not start a VM here: {r.stderr[-300:]}")
+    return r
+
+
 @pytest.mark.skipif(not VCAN_VM.exists(), reason="no ../shared/tools/vcan-vm on this machine")
 def test_capture_over_socketcan_fd_in_a_vm():
     work = ROOT / "hil_tests" / ".work"
@@ -55,18 +73,7 @@ def test_capture_over_socketcan_fd_in_a_vm():
         bus.shutdown()
         sys.exit(cap.wait(timeout=300))
     """)
-    (work / "run.py").write_text(script)
-    # The guest hides the host's /tmp, /run and /var/tmp: a checkout (and its venv) there must be
-    # shown explicitly.
-    hidden = ("/tmp/", "/run/", "/var/tmp/")
-    extra = ["--rw", str(ROOT)] if str(ROOT).startswith(hidden) else []
-    venv = Path(sys.prefix).resolve()
-    if str(venv).startswith(hidden) and ROOT not in venv.parents:
-        extra += ["--ro", str(venv)]
-    r = subprocess.run([str(VCAN_VM), *extra, "--workdir", str(work), "--timeout", "420", "--", sys.executable, "run.py"],
-                       capture_output=True, text=True, timeout=600)
-    if r.returncode != 0 and "kvm" not in r.stderr.lower() and "qemu" in r.stderr.lower() and "not found" in r.stderr.lower():
-        pytest.skip(f"vcan-vm could not start a VM here: {r.stderr[-300:]}")
+    r = _vm(work, script)
     assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-2000:])
     man = json.loads((work / "session" / "manifest.json").read_text())
     t = man["tables"]
@@ -76,19 +83,6 @@ def test_capture_over_socketcan_fd_in_a_vm():
     assert all(v["lost"] == 0 and v["duplicates"] == 0 for v in t["loss"].values())
     assert man["bus"]["source"] == "vcan0" and man["bus"]["fd"] is True
 
-
-def _vm(work: Path, script: str, timeout_s: int = 420):
-    (work / "run.py").write_text(script)
-    hidden = ("/tmp/", "/run/", "/var/tmp/")
-    extra = ["--rw", str(ROOT)] if str(ROOT).startswith(hidden) else []
-    venv = Path(sys.prefix).resolve()
-    if str(venv).startswith(hidden) and ROOT not in venv.parents:
-        extra += ["--ro", str(venv)]
-    r = subprocess.run([str(VCAN_VM), *extra, "--workdir", str(work), "--timeout", str(timeout_s), "--",
-                        sys.executable, "run.py"], capture_output=True, text=True, timeout=timeout_s + 180)
-    if r.returncode != 0 and "qemu" in r.stderr.lower() and "not found" in r.stderr.lower():
-        pytest.skip(f"vcan-vm could not start a VM here: {r.stderr[-300:]}")
-    return r
 
 
 @pytest.mark.skipif(not VCAN_VM.exists(), reason="no ../shared/tools/vcan-vm on this machine")

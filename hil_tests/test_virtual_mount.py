@@ -13,6 +13,7 @@ re-run offline) reproduces the node's STATE.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import subprocess
@@ -48,15 +49,29 @@ def program():
     return PROGRAM
 
 
-def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
-    run = sled_run(1.43, "uniform", seed=1)
-    ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=1800)
-    proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60"],
+@contextlib.contextmanager
+def virtual_rig(program, stream, *options):
+    """The virtual mount program on stream (with fault options), and the host's slcan bus on its
+    pseudo-terminal; both closed afterwards."""
+    proc = subprocess.Popen([str(program), "--sensors", str(stream), "--idle-exit", "60", *options],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         pty = proc.stdout.readline().strip()
         assert pty.startswith("/dev/"), proc.stderr.read()
         bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
+        try:
+            yield bus
+        finally:
+            bus.shutdown()
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
+    run = sled_run(1.43, "uniform", seed=1)
+    ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=1800)
+    with virtual_rig(program, tmp_path / "stream.txt") as bus:
         decoder = BatchDecoder()
         # The fusion node's rig model over CAN before the run (the demo's tuned process noise), and
         # an impossible value refused.
@@ -65,14 +80,8 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
         res = set_config(bus, decoder, 1, {**rig_model, "L1_INERTIA_KG_M2": -1.0})
         assert res == {**{k: "OK" for k in rig_model}, "L1_INERTIA_KG_M2": "BAD_ARGUMENT"}
         threading.Timer(2.5, lambda: send_command(bus, decoder, "SET_RATE", token=9, arg=500)).start()
-        try:
-            summary = capture(bus, tmp_path / "s", quiet=True, discover_s=1.0, start=True, duration=15,
-                              rig={"rig_model": rig_model})  # what was set above, as a lab's rig file would
-        finally:
-            bus.shutdown()
-    finally:
-        proc.kill()
-        proc.wait()
+        summary = capture(bus, tmp_path / "s", quiet=True, discover_s=1.0, start=True, duration=15,
+                          rig={"rig_model": rig_model})  # what was set above, as a lab's rig file would
     assert summary["stop_reason"] == "duration reached"
     assert set(summary["nodes"]) == {"1", "2"}
     assert summary["nodes"]["1"]["firmware"] == "0.1.0"
@@ -116,20 +125,9 @@ def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path)
     and the silent node are reported, node 1 keeps streaming to the end."""
     run = sled_run(1.43, "uniform", seed=2)
     ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=1600)
-    proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60",
-                             "--drop-every", "97", "--corrupt-every", "151", "--sensor-dead", "2:800",
-                             "--kill-node", "2:1200"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        pty = proc.stdout.readline().strip()
-        bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
-        try:
-            summary = capture(bus, tmp_path / "f", quiet=True, discover_s=1.0, start=True, duration=14)
-        finally:
-            bus.shutdown()
-    finally:
-        proc.kill()
-        proc.wait()
+    with virtual_rig(program, tmp_path / "stream.txt", "--drop-every", "97", "--corrupt-every", "151",
+                     "--sensor-dead", "2:800", "--kill-node", "2:1200") as bus:
+        summary = capture(bus, tmp_path / "f", quiet=True, discover_s=1.0, start=True, duration=14)
     assert summary["stop_reason"] == "duration reached"  # a garbled line does not end the capture
     assert summary["corrupt_frames"] > 10
     loss = summary["loss"]
@@ -150,18 +148,8 @@ def test_a_hung_mount_is_reset_by_its_watchdog_and_the_reset_is_reported(program
     reset (uptime went back); node 1 streams on."""
     run = sled_run(1.43, "uniform", seed=5)
     ticks = write_sensor_stream(run, tmp_path / "stream.txt", ticks=2500)
-    proc = subprocess.Popen([str(program), "--sensors", str(tmp_path / "stream.txt"), "--idle-exit", "60",
-                             "--hang-node", "2:700"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        pty = proc.stdout.readline().strip()
-        bus = can.Bus(interface="slcan", channel=pty, sleep_after_open=0.1, fd=True)
-        try:
-            summary = capture(bus, tmp_path / "w", quiet=True, discover_s=1.0, start=True, duration=16)
-        finally:
-            bus.shutdown()
-    finally:
-        proc.kill()
-        proc.wait()
+    with virtual_rig(program, tmp_path / "stream.txt", "--hang-node", "2:700") as bus:
+        summary = capture(bus, tmp_path / "w", quiet=True, discover_s=1.0, start=True, duration=16)
     assert summary["node_resets"].get("2") == 1 and not summary["node_resets"].get("1")
     assert summary["nodes"]["2"]["reset_cause"] == 1       # WATCHDOG, from node 2's STATUS
     assert summary["nodes"]["2"]["mode"] == 0              # idle after the reset
