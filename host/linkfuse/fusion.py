@@ -31,7 +31,7 @@ REST_METHODS = ("conventional+rest", "dmf+rest", "proposed+rest", "control:gyro+
 # The ablation beyond the thesis (issue #8): controls, then one addition at a time and together.
 ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+scale", "proposed+rest+arn+scale",
                     "control:gyro+accel+rest+arn", "conventional+rest+field", "proposed+rest+arn+field",
-                    "proposed+rest+arn+highg")
+                    "proposed+rest+arn+field+pair", "proposed+rest+arn+highg")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
 _SCALE_FILTERS = {2: _core.PlanarEkf2Scale}  # compiled with the gyro scale states (5N)
@@ -97,6 +97,9 @@ for _m in ("dmf", "proposed", "control:gyro+accel"):
 # proposed filter (coupled pair) with it instead of the previous-step reference.
 SENSOR_SETS["conventional+rest+field"] = dict(SENSOR_SETS["conventional+rest"], mag_model="field")
 SENSOR_SETS["proposed+rest+arn+field"] = dict(SENSOR_SETS["proposed+rest+arn"], mag_model="field")
+# ... and with the pair-difference term: the pair's measured field difference sets how fast the
+# heading may move (PAIR_GRID: a small base rate, the term's length scale tuned).
+SENSOR_SETS["proposed+rest+arn+field+pair"] = SENSOR_SETS["proposed+rest+arn+field"]
 # With the high-g accelerometer (the sensor set is the same: the filter uses the part when the
 # recording has it); the benchmark runs it on recordings simulated with the part.
 SENSOR_SETS["proposed+rest+arn+highg"] = dict(SENSOR_SETS["proposed+rest+arn"], use_highg=True)
@@ -149,6 +152,10 @@ EKF_GRID = [dict(torque_psd_N2m2s=q, mag_noise_uT=m, mag_b_noise_uT=m, accel_noi
 # replaces the magnetometer-trust axis: 24 points as well.
 FIELD_GRID = [dict(torque_psd_N2m2s=q, field_heading_var_per_m=v, accel_noise_m_s2=_AN * a)
               for q in (1e-4, 1e-3, 1e-2, 1e-1) for v in (0.005, 0.05, 0.5) for a in (1.0, 10.0)]
+# The pair-difference term: a small base rate (a uniform field then acts like the initial
+# reference) and the term's length scale instead of the base rate's axis.
+PAIR_GRID = [dict(torque_psd_N2m2s=q, field_heading_var_per_m=0.005, field_pair_length_m=l, accel_noise_m_s2=_AN * a)
+             for q in (1e-4, 1e-3, 1e-2, 1e-1) for l in (0.03, 0.1, 0.3) for a in (1.0, 10.0)]
 VQF_GRID = [dict(tauAcc=a, tauMag=m, magDistRejectionEnabled=d) for a in (1.0, 3.0, 10.0)
             for m in (1.0, 3.0, 9.0, 30.0) for d in (True, False)]
 
@@ -252,9 +259,17 @@ def joint_rmse_deg(res: FusionResult, raw: RawRecording, t_from: float, t_to: fl
     return np.sqrt(np.mean(err ** 2, axis=0))
 
 
+def grid_for(method: str) -> list[dict]:
+    if method == "vqf":
+        return VQF_GRID
+    if method.endswith("+pair"):
+        return PAIR_GRID
+    return FIELD_GRID if "field" in method else EKF_GRID
+
+
 def tune(method: str, runs: list, grid: list[dict] | None = None) -> tuple[dict, float]:
     """Picks the grid point with the lowest mean joint RMSE over the tuning runs (SledRun list)."""
-    grid = grid or (VQF_GRID if method == "vqf" else FIELD_GRID if "field" in method else EKF_GRID)
+    grid = grid or grid_for(method)
     best, best_err = None, np.inf
     for g in grid:
         errs = []

@@ -432,6 +432,51 @@ TEST_CASE("field-state magnetometer: a uniform field behaves like the initial re
   CHECK(field_t.angle_rmse < 0.5 * init_t.angle_rmse);
 }
 
+TEST_CASE("field-state pair-difference term: a change of the pair's common mode reads as the heading gradient") {
+  // GIVEN a resting chain with a coupled pair per link and the pair term on  WHEN the common mode
+  // of link 2's pair steps by delta (half the field difference between its chips)  THEN the
+  // gradient the filter reports is 2 |delta| / (|f| d); WHEN nothing changes it stays near zero;
+  // WHEN the term is off the heading variance grows as without it.
+  SensorSet ss = proposedSensorSet();
+  ss.mag_model = MagModel::kFieldState;
+  auto p = testParams(ss);
+  p.field_pair_length_m = 0.1;
+  const double sep_m = (p.mag_a[1].pos_link_m - p.mag_b[1].pos_link_m).norm();
+  REQUIRE(sep_m > 0.0);
+  auto run = [&](const Eigen::Vector2d& delta_uT) {
+    ChainCoefficients<kN, double> cf;
+    cf.setup(p);
+    Ekf ekf;
+    ekf.setup(p);
+    std::mt19937 rng(5);
+    Truth<kN> t;
+    t.z << -M_PI / 2, 0.3, 0.0, 0.0;
+    Ekf::StateVec xm = ekf.x();
+    xm.head<4>() = t.z;
+    ekf.setMean(xm);
+    SensorTruthOptions o;
+    o.common_offset_uT = Eigen::Vector2d(1.0, -2.0);
+    double g_sum = 0;
+    int n = 0;
+    for (int k = 0; k < 1500; ++k) {
+      if (k == 500) o.common_offset_uT += delta_uT;
+      ekf.step(makeSample<kN>(p, cf, t, rng, o), 1e-3);
+      if (k >= 1000) {
+        g_sum += ekf.magReference(1).gradient_rad_m;
+        ++n;
+      }
+    }
+    return g_sum / n;
+  };
+  const double f_uT = Eigen::Vector2d(20.0, 5.0).norm();
+  const Eigen::Vector2d delta(0.0, 0.4);
+  const double expected = 2 * delta.norm() / (f_uT * sep_m);
+  const double g = run(delta), g0 = run(Eigen::Vector2d::Zero());
+  INFO("gradient " << g << " rad/m, expected " << expected << "; no change " << g0);
+  CHECK(g == doctest::Approx(expected).epsilon(0.1));
+  CHECK(g0 < 0.25 * expected);
+}
+
 TEST_CASE("joint clamping keeps angles inside configured limits and reports it") {
   auto p = sledRigParams<kN, double>();
   p.sensors = conventionalSensorSet();

@@ -39,12 +39,13 @@ LABEL = {"conventional": "conventional (gyro + mag, initial ref.)", "dmf": "DMF 
          "control:gyro+accel+rest+arn": "control: gyro + DMF + rest + adaptive rate noise, no magnetometer",
          "conventional+rest+field": "gyro + field-state magnetometer + rest",
          "proposed+rest+arn+field": "DMF + coupled pair, field-state model + rest + adaptive rate noise",
+         "proposed+rest+arn+field+pair": "... + pair-difference term",
          "proposed+rest+arn+highg": "proposed + rest + adaptive rate noise + high-g accelerometer"}
 COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple",
          "conventional+rest": "darkgreen", "dmf+rest": "saddlebrown", "proposed+rest": "darkred",
          "control:gyro+accel+rest": "0.4", "control:gyro+rest": "0.7", "proposed+rest+arn": "tab:blue",
          "proposed+rest+scale": "tab:cyan", "proposed+rest+arn+scale": "navy", "control:gyro+accel+rest+arn": "0.55",
-         "conventional+rest+field": "olive", "proposed+rest+arn+field": "magenta", "proposed+rest+arn+highg": "teal"}
+         "conventional+rest+field": "olive", "proposed+rest+arn+field": "magenta", "proposed+rest+arn+field+pair": "pink", "proposed+rest+arn+highg": "teal"}
 TUNING_SEEDS = (1000, 1001)
 
 

@@ -84,6 +84,7 @@ struct Coefficients {
   S mag_var_a_uT2 = S(0), mag_var_b_uT2 = S(0), mag_ref_var_uT2 = S(0);
   S gyro_sat_rad_s = S(0), accel_sat_m_s2 = S(0), highg_sat_m_s2 = S(0);
   Mat2<S> R_link_mag_a[N];  // in-plane blocks of the magnetometer mountings
+  S mag_pair_sep_m[N];       // distance between the two chips of link i's pair
 };
 
 template <int N, typename S>
@@ -91,6 +92,15 @@ struct MagReference {
   Vec2<S> z_uT = Vec2<S>::Zero();  // m_W (initial) or z_prev (previous step), see models.hpp
   S var_uT2 = S(0);
   bool valid = false;
+  // Field state with the pair-difference term: the coupled pair's common mode c = (z_A + z_B) / 2
+  // is the chips' offset plus half the difference of the fields at their two positions. Its
+  // low-passed change since rest is that difference, i.e. the local gradient of the field's
+  // heading (rad per metre), which sets how fast the heading state may move.
+  Vec2<S> common0_uT = Vec2<S>::Zero(), common_lp_uT = Vec2<S>::Zero();
+  bool common_valid = false;
+  S since_pair_s = S(0), pair_age_s = S(0);
+  int pair_rest_count = 0;
+  S gradient_rad_m = S(0);
 };
 
 // kScale: compile the gyro scale-factor states in (SensorSet::estimate_gyro_scale then switches
@@ -115,6 +125,8 @@ class PlanarEkf {
     coeffs_.highg_sat_m_s2 = params_.highg_range_m_s2 * (S(1) - params_.saturation_margin);
     for (int i = 0; i < N; ++i)
       coeffs_.R_link_mag_a[i] = params_.mag_a[i].R_link_sensor.template block<2, 2>(0, 0);
+    for (int i = 0; i < N; ++i)
+      coeffs_.mag_pair_sep_m[i] = (params_.mag_a[i].pos_link_m - params_.mag_b[i].pos_link_m).norm();
     counters_ = Counters{};
     for (int& r : gate_run_) r = 0;
     rest_ = RestEstimate<N, S>{};
@@ -420,7 +432,7 @@ class PlanarEkf {
 
   // In-plane magnetometer reading of link i in its link frame, with its variance, from the
   // configured source. Returns false if the reading is not there or not usable.
-  bool magReading(const Sample<N, S>& s, int i, Vec2<S>& z_link, S& var) {
+  bool magReading(const Sample<N, S>& s, int i, Vec2<S>& z_link, S& var, Vec2<S>* common = nullptr) {
     const bool single = params_.sensors.mag_source == MagSource::kSingle;
     const bool fresh = single ? (s.flags[i] & kSampleMagA)
                               : ((s.flags[i] & kSampleMagA) && (s.flags[i] & kSampleMagB));
@@ -438,15 +450,19 @@ class PlanarEkf {
                        coeffs_.mag_var_a_uT2, coeffs_.mag_var_b_uT2);
     z_link = coeffs_.R_link_mag_a[i] * pr.field_a;
     var = pr.field_var_uT2;
+    if (common) *common = pr.common_offset;
     return true;
   }
 
   void updateMagLink(const Sample<N, S>& s, int i) {
-    Vec2<S> z;
+    Vec2<S> z, common(S(0), S(0));
     S var;
-    if (!magReading(s, i, z, var)) return;
     const MagModel model = params_.sensors.mag_model;
+    const bool pair_term = model == MagModel::kFieldState && params_.field_pair_length_m > S(0) &&
+                           params_.sensors.mag_source == MagSource::kCoupledPair && coeffs_.mag_pair_sep_m[i] > S(0);
+    if (!magReading(s, i, z, var, pair_term ? &common : nullptr)) return;
     MagReference<N, S>& ref = mag_ref_[i];
+    if (pair_term) trackPairDifference(i, z, common);
     if (!ref.valid) {  // first reading: take the reference, nothing to compare with yet
       captureReference(i, z, var);
       status_ |= kStatusMagSkipped | kStatusMagRefCaptured;
@@ -470,6 +486,34 @@ class PlanarEkf {
     if (!magHeadingMeasurement<N, S>(x_, i, z, var_used, m)) return;
     if (fuse<1>(m, UpdateKind::kMag)) status_ |= kStatusMagUsed;
     if (!disturbed) mag_ref_[i].z_uT = z;
+  }
+
+  // The pair-difference term: low-pass the common mode, take its value while the rig rests
+  // (before the first motion with rest zeroing, and the first 10 time constants, which the filter
+  // assumes are at rest without it), and turn the change into
+  // a heading gradient: the field component across the pair changes by |f| * dpsi over the chips'
+  // separation d, and c carries half of it, so |dpsi / dx| ~= 2 |c - c0| / (|f| d).
+  void trackPairDifference(int i, const Vec2<S>& z_link, const Vec2<S>& common) {
+    MagReference<N, S>& ref = mag_ref_[i];
+    if (!ref.common_valid) {
+      ref.common_lp_uT = ref.common0_uT = common;
+      ref.common_valid = true;
+      ref.since_pair_s = ref.pair_age_s = S(0);
+      ref.pair_rest_count = 1;
+      return;
+    }
+    const S a = std::min(S(1), ref.since_pair_s / params_.field_pair_tau_s);
+    ref.pair_age_s += ref.since_pair_s;
+    ref.since_pair_s = S(0);
+    ref.common_lp_uT += a * (common - ref.common_lp_uT);
+    if ((params_.sensors.rest_zeroing && !rest_.done) || ref.pair_age_s < S(10) * params_.field_pair_tau_s) {
+      // the rest value: the running mean (the low-pass alone would keep its own noise)
+      ++ref.pair_rest_count;
+      ref.common0_uT += (common - ref.common0_uT) / S(ref.pair_rest_count);
+    }
+    const S f = z_link.norm();
+    ref.gradient_rad_m = f > S(0) ? S(2) * (ref.common_lp_uT - ref.common0_uT).norm() / (f * coeffs_.mag_pair_sep_m[i])
+                                  : S(0);
   }
 
   // Disturbance gate on the field norm (|z| against the reference's norm, the same in any frame):
@@ -500,9 +544,11 @@ class PlanarEkf {
       const Vec2<S> e(std::cos(theta), std::sin(theta)), e_perp(-std::sin(theta), std::cos(theta));
       const Vec2<S>& pos = params_.mag_a[i].pos_link_m;
       const Vec2<S> v = v_joint + omega * (pos.x() * e_perp - pos.y() * e);
+      mag_ref_[i].since_pair_s += dt_s;
       if (mag_ref_[i].valid) {
         const int c = Layout::clone(i);
-        P_(c, c) += params_.field_heading_var_per_m * v.norm() * dt_s + sq(params_.field_heading_rw_rad_sqrt_s) * dt_s;
+        const S per_m = params_.field_heading_var_per_m + params_.field_pair_length_m * sq(mag_ref_[i].gradient_rad_m);
+        P_(c, c) += per_m * v.norm() * dt_s + sq(params_.field_heading_rw_rad_sqrt_s) * dt_s;
       }
       v_joint += omega * params_.links[i].length_m * e_perp;
     }

@@ -133,6 +133,14 @@ struct Params {
   // a slow random walk in time.
   S field_heading_var_per_m = S(0.05);   // rad^2 per m travelled
   S field_heading_rw_rad_sqrt_s = S(1e-3);
+  // The pair-difference term (coupled pair only; 0 switches it off): the two chips of a pair sit
+  // mag_pair_sep apart, so the change of their common mode since rest measures the heading's
+  // gradient g (rad/m) where the link is; the heading variance then grows by
+  // (field_heading_var_per_m + field_pair_length_m * g^2) per metre travelled, i.e. g^2 times
+  // the distance over which such a gradient is assumed to persist. The common mode is low-passed
+  // with field_pair_tau_s (its per-sample noise is ~0.4 uT, the signal tenths of a uT).
+  S field_pair_length_m = S(0);
+  S field_pair_tau_s = S(0.05);
 
   // Magnetic disturbance gating: relative deviation of |z| from the reference norm.
   S mag_norm_tolerance = S(0.15);
