@@ -1,0 +1,523 @@
+// Error-state EKF for a 3D kinematic tree relative to an observed reference link (thesis ch. 7,
+// with the corrections and additions of docs: issue #9).
+//
+// State (runtime layout within compiled maxima; D = the chain's degrees of freedom):
+//   [0, D)        joint coordinates: hinge/two-axis angles; for a ball joint the 3-vector error
+//                 delta of its quaternion (Phi = Phi_hat Exp(delta), reset to 0 after each update)
+//   [D, 2D)       joint rates (ball: relative angular velocity in child axes)
+//   [2D, 3D)      joint accelerations (constant-acceleration model; held at 0 with order 1)
+//   [3D, 3D+3M)   gyro biases of the M IMUs (sensor axes)
+// Process: per coordinate a constant-acceleration (white jerk) or constant-rate (white
+// acceleration) kinematic model; a ball joint integrates its quaternion with the rate, and its
+// error transforms with Exp(Delta)^T (right error). The planar Lagrangian model stays in ekf.hpp.
+// Measurements, per IMU and sequentially (one scalar row at a time, each gated):
+//   gyro   = R_s^T R_c^T omega_c + b
+//   accel  = R_s^T R_c^T (a_sensor - g)     (dynamic measurement fusion in 3D: centripetal and
+//                                            tangential terms from the joint rates/accelerations)
+// with Jacobians by forward-mode differentiation of the kinematics (kinematics.hpp, dual.hpp).
+// Quasi-static mode: an IMU whose |f| is near g and whose rate is low gets a weight w in [0, 1]
+// (smoothstep of both); its accelerometer model keeps (1 - w) of the motion terms (w = 1: pure
+// gravity, an inclination correction), and a joint whose child and parent are both quasi-static
+// gets zero-rate and zero-acceleration pseudo-measurements with variance sigma^2 / w, so the
+// switch is smooth.
+//
+// No heap: every array is sized by the template maxima; no exceptions: setup() returns a code.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+
+#include <Eigen/Geometry>
+
+#include "dual.hpp"
+#include "kinematics.hpp"
+#include "spec.hpp"
+
+namespace linkfuse::est::c3d {
+
+enum class SetupError : std::uint8_t {
+  kOk = 0,
+  kTooManyJoints,
+  kTooManyImus,
+  kBadParent,      // a joint's parent is not an earlier link
+  kBadAxis,        // an axis is not a unit vector, or a two-axis joint's axes are parallel
+  kBadImuLink,     // an IMU on the reference link or on a link that does not exist
+  kPathTooLong,    // more coordinates on one IMU's path than the build's kMaxPathDof
+  kTooManyDof,
+  kBadParams,
+};
+
+template <typename S>
+struct Params3d {
+  int order = 2;                      // 2: constant acceleration; 1: constant rate
+  S jerk_psd = S(2e3);                // rad^2/s^5 per coordinate (order 2)
+  S accel_psd = S(50);                // rad^2/s^3 per coordinate (order 1)
+  // BNO055 per-sample noise at 1 kHz from the datasheet densities (gyro 0.014 dps/sqrt(Hz),
+  // accelerometer 150 ug/sqrt(Hz), Table 3-4/3-5), the same figures as the planar filter's.
+  S gyro_noise_rad_s = S(0.014 * M_PI / 180.0 * 22.4);
+  S accel_noise_m_s2 = S(150e-6 * 9.80665 * 22.4);
+  S gyro_range_rad_s = S(2000.0 * M_PI / 180.0);
+  S accel_range_m_s2 = S(16 * 9.80665);
+  S saturation_margin = S(0.02);
+  S sigma0_q_rad = S(0.02);
+  S sigma0_rate_rad_s = S(0.05);
+  S sigma0_acc_rad_s2 = S(1.0);
+  S sigma0_gyro_bias_rad_s = S(1.0 * M_PI / 180.0);  // BNO055 zero-rate offset +-1 dps
+  S gyro_bias_rw_rad_s_sqrt_s = S(1e-4);
+  bool estimate_gyro_bias = true;
+  S gate_sigma = S(6);  // per scalar row; 0 switches the gate off
+  // Quasi-static mode.
+  bool quasi_static = true;
+  S qs_force_tol_m_s2 = S(0.6);  // | |f| - g | below this counts as quasi-static
+  S qs_rate_tol_rad_s = S(0.3);  // |omega - b| below this
+  S qs_zero_rate_sigma_rad_s = S(0.01);
+  S qs_zero_acc_sigma_rad_s2 = S(0.2);
+};
+
+template <int kMaxImus, typename S>
+struct Sample3d {
+  Vec3<S> gyro_rad_s[kMaxImus];
+  Vec3<S> accel_m_s2[kMaxImus];
+  std::uint8_t fresh[kMaxImus] = {};  // bit 0 gyro, bit 1 accel
+};
+
+struct Counters3d {
+  std::uint32_t steps = 0, rows_used = 0, rows_gated = 0, saturated = 0, zero_rate_rows = 0, nonfinite = 0;
+};
+
+template <int kMaxJoints, int kMaxDof, int kMaxImus, int kMaxPathDof, typename S = float>
+class ChainEkf {
+ public:
+  static constexpr int kMaxDim = 3 * kMaxDof + 3 * kMaxImus;
+  static constexpr int kK = 3 * kMaxPathDof;  // differentiation directions per IMU
+  using Spec = ChainSpec<kMaxJoints, kMaxImus, S>;
+  using D = Dual<S, kK>;
+  using StateVec = Vec<S, kMaxDim>;
+  using Cov = Mat<S, kMaxDim, kMaxDim>;
+  using Sample = Sample3d<kMaxImus, S>;
+
+  SetupError setup(const Spec& spec, const Params3d<S>& params) {
+    if (spec.n_joints < 1 || spec.n_joints > kMaxJoints) return SetupError::kTooManyJoints;
+    if (spec.n_imus < 0 || spec.n_imus > kMaxImus) return SetupError::kTooManyImus;
+    if (spec.dof() > kMaxDof) return SetupError::kTooManyDof;
+    if (!(params.order == 1 || params.order == 2) || !(params.gyro_noise_rad_s > S(0)) ||
+        !(params.accel_noise_m_s2 > S(0)))
+      return SetupError::kBadParams;
+    int off = 0;
+    for (int j = 0; j < spec.n_joints; ++j) {
+      const JointSpec<S>& js = spec.joints[j];
+      if (js.parent < 0 || js.parent > j) return SetupError::kBadParent;
+      if (std::fabs(js.axis1.norm() - S(1)) > S(1e-3)) return SetupError::kBadAxis;
+      if (js.type == JointType::kTwoAxis &&
+          (std::fabs(js.axis2.norm() - S(1)) > S(1e-3) || js.axis1.cross(js.axis2).norm() < S(0.1)))
+        return SetupError::kBadAxis;
+      offset_[j] = off;
+      off += dofOf(js.type);
+    }
+    for (int i = 0; i < spec.n_imus; ++i) {
+      const int link = spec.imus[i].link;
+      if (link < 1 || link > spec.n_joints) return SetupError::kBadImuLink;
+      int len = 0, path_dof = 0;
+      for (int l = link; l != 0; l = spec.joints[l - 1].parent) {
+        ++len;
+        path_dof += dofOf(spec.joints[l - 1].type);
+      }
+      if (path_dof > kMaxPathDof) return SetupError::kPathTooLong;
+      path_len_[i] = len;
+      int k = len;
+      for (int l = link; l != 0; l = spec.joints[l - 1].parent) path_[i][--k] = l - 1;
+    }
+    spec_ = spec;
+    params_ = params;
+    dof_ = off;
+    dim_ = 3 * dof_ + 3 * spec.n_imus;
+    reset();
+    return SetupError::kOk;
+  }
+
+  // Initial pose from the spec (q0), rates and accelerations zero, biases zero.
+  void reset() {
+    x_.setZero();
+    P_.setZero();
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const JointSpec<S>& js = spec_.joints[j];
+      if (js.type == JointType::kBall) {
+        ball_hat_[j] = Eigen::Quaternion<S>(js.q0[0], js.q0[1], js.q0[2], js.q0[3]).normalized();
+      } else {
+        for (int k = 0; k < dofOf(js.type); ++k) x_(offset_[j] + k) = js.q0[k];
+      }
+    }
+    for (int k = 0; k < dof_; ++k) {
+      P_(k, k) = sq(params_.sigma0_q_rad);
+      P_(dof_ + k, dof_ + k) = sq(params_.sigma0_rate_rad_s);
+      P_(2 * dof_ + k, 2 * dof_ + k) = params_.order == 2 ? sq(params_.sigma0_acc_rad_s2) : S(0);
+    }
+    for (int k = 3 * dof_; k < dim_; ++k)
+      P_(k, k) = params_.estimate_gyro_bias ? sq(params_.sigma0_gyro_bias_rad_s) : S(0);
+    for (int j = 0; j < kMaxJoints; ++j) ball_step_[j].setIdentity();
+    counters_ = Counters3d{};
+  }
+
+  void step(const Sample& s, const ReferenceMotion<S>& ref, S dt_s) {
+    if (dt_s > S(0) && dt_s < S(0.1)) predict(dt_s);
+    update(s, ref);
+    ++counters_.steps;
+  }
+
+  void predict(S dt_s) {
+    const S dt2 = dt_s * dt_s;
+    const bool o2 = params_.order == 2;
+    // mean
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const int d = dofOf(spec_.joints[j].type), o = offset_[j];
+      if (spec_.joints[j].type == JointType::kBall) {
+        Vec3<S> delta;
+        for (int k = 0; k < 3; ++k)
+          delta(k) = x_(dof_ + o + k) * dt_s + (o2 ? S(0.5) * x_(2 * dof_ + o + k) * dt2 : S(0));
+        ball_step_[j] = expMap(delta);
+        ball_hat_[j] = (ball_hat_[j] * quatExp(delta)).normalized();
+      } else {
+        for (int k = 0; k < d; ++k)
+          x_(o + k) += x_(dof_ + o + k) * dt_s + (o2 ? S(0.5) * x_(2 * dof_ + o + k) * dt2 : S(0));
+      }
+      if (o2)
+        for (int k = 0; k < d; ++k) x_(dof_ + o + k) += x_(2 * dof_ + o + k) * dt_s;
+    }
+    // covariance: P <- F P F^T, F applied as row operations and then as column operations (it is
+    // block-sparse: per coordinate a 3x3 upper-triangular block, per ball joint 3x3 blocks)
+    applyF(dt_s, true);
+    applyF(dt_s, false);
+    // process noise
+    for (int j = 0; j < spec_.n_joints; ++j)
+      for (int k = 0; k < dofOf(spec_.joints[j].type); ++k) {
+        const int ip = offset_[j] + k, ir = dof_ + ip, ia = 2 * dof_ + ip;
+        if (o2) {
+          const S q = params_.jerk_psd;
+          P_(ip, ip) += q * dt2 * dt2 * dt_s / S(20);
+          P_(ip, ir) += q * dt2 * dt2 / S(8);
+          P_(ip, ia) += q * dt2 * dt_s / S(6);
+          P_(ir, ir) += q * dt2 * dt_s / S(3);
+          P_(ir, ia) += q * dt2 / S(2);
+          P_(ia, ia) += q * dt_s;
+          P_(ir, ip) = P_(ip, ir);
+          P_(ia, ip) = P_(ip, ia);
+          P_(ia, ir) = P_(ir, ia);
+        } else {
+          const S q = params_.accel_psd;
+          P_(ip, ip) += q * dt2 * dt_s / S(3);
+          P_(ip, ir) += q * dt2 / S(2);
+          P_(ir, ir) += q * dt_s;
+          P_(ir, ip) = P_(ip, ir);
+        }
+      }
+    if (params_.estimate_gyro_bias)
+      for (int k = 3 * dof_; k < dim_; ++k) P_(k, k) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
+    clampLimits();
+  }
+
+  void update(const Sample& s, const ReferenceMotion<S>& ref) {
+    for (int i = 0; i < spec_.n_imus; ++i) qs_weight_[i] = S(0);
+    for (int i = 0; i < spec_.n_imus; ++i) updateImu(s, ref, i);
+    if (params_.quasi_static) zeroRateUpdates(ref);
+  }
+
+  // --- outputs -----------------------------------------------------------------------------
+  int dof() const { return dof_; }
+  int dim() const { return dim_; }
+  const StateVec& x() const { return x_; }
+  const Cov& P() const { return P_; }
+  const Spec& spec() const { return spec_; }
+  int offset(int joint) const { return offset_[joint]; }
+  const Counters3d& counters() const { return counters_; }
+  S quasiStaticWeight(int imu) const { return qs_weight_[imu]; }
+  // The joint's rotation Phi (joint axes -> child axes) as estimated.
+  Mat3<S> jointRotation(int j) const {
+    const JointSpec<S>& js = spec_.joints[j];
+    const int o = offset_[j];
+    if (js.type == JointType::kBall) return ball_hat_[j].toRotationMatrix();
+    Mat3<S> r = Eigen::AngleAxis<S>(x_(o), js.axis1).toRotationMatrix();
+    if (js.type == JointType::kTwoAxis) r = r * Eigen::AngleAxis<S>(x_(o + 1), js.axis2).toRotationMatrix();
+    return r;
+  }
+  Eigen::Quaternion<S> ballQuaternion(int j) const { return ball_hat_[j]; }
+
+  // For tests and the offline tools: the predicted IMU reading and its Jacobian over the whole
+  // state (rows: gyro xyz, accel xyz), at the current state.
+  void predictImu(const ReferenceMotion<S>& ref, int i, Vec<S, 6>& h, Mat<S, 6, kMaxDim>& H, S dyn_scale = S(1)) const {
+    int idx[kK];
+    int n_act = 0;
+    D out[6];
+    evalImu(ref, i, dyn_scale, out, idx, n_act);
+    H.setZero();
+    for (int r = 0; r < 6; ++r) {
+      h(r) = out[r].v;
+      for (int a = 0; a < n_act; ++a) H(r, idx[a]) = out[r].d[a];
+    }
+    for (int r = 0; r < 3; ++r) {
+      h(r) += x_(biasIndex(i) + r);
+      H(r, biasIndex(i) + r) = S(1);
+    }
+  }
+  // Sets the mean (tests): ball deltas must be 0 (the quaternion is set separately).
+  void setMean(const StateVec& x) { x_ = x; }
+  void setBall(int j, const Eigen::Quaternion<S>& q) { ball_hat_[j] = q.normalized(); }
+
+ private:
+  static S sq(S v) { return v * v; }
+  int biasIndex(int i) const { return 3 * dof_ + 3 * i; }
+
+  static Eigen::Quaternion<S> quatExp(const Vec3<S>& v) {
+    const S a = v.norm();
+    if (a < S(1e-9)) return Eigen::Quaternion<S>(S(1), S(0.5) * v.x(), S(0.5) * v.y(), S(0.5) * v.z());
+    const S s = std::sin(S(0.5) * a) / a;
+    return Eigen::Quaternion<S>(std::cos(S(0.5) * a), s * v.x(), s * v.y(), s * v.z());
+  }
+  static Mat3<S> expMap(const Vec3<S>& v) { return quatExp(v).toRotationMatrix(); }
+
+  // Rows (left = true) or columns of P multiplied by F.
+  void applyF(S dt_s, bool left) {
+    const bool o2 = params_.order == 2;
+    const S half_dt2 = S(0.5) * dt_s * dt_s;
+    auto line = [&](int k) {
+      Eigen::Matrix<S, 1, kMaxDim> v;
+      if (left)
+        v.head(dim_) = P_.row(k).head(dim_);
+      else
+        v.head(dim_) = P_.col(k).head(dim_).transpose();
+      return v;
+    };
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const int d = dofOf(spec_.joints[j].type), o = offset_[j];
+      if (spec_.joints[j].type == JointType::kBall) {
+        // delta' = Exp(Delta)^T delta + dt w + dt^2/2 w'  (J_r(Delta) ~ I: |Delta| < 0.02 rad at
+        // 1 kHz and 20 rad/s, a 0.3 % error in a term that is itself small)
+        const Mat3<S> A = ball_step_[j].transpose();
+        Mat<S, 3, kMaxDim> rows;
+        for (int k = 0; k < 3; ++k) rows.row(k).head(dim_) = line(o + k).head(dim_);
+        for (int k = 0; k < 3; ++k) {
+          Vec<S, kMaxDim> acc;
+          acc.head(dim_) = (A(k, 0) * rows.row(0).head(dim_) + A(k, 1) * rows.row(1).head(dim_) +
+                            A(k, 2) * rows.row(2).head(dim_) + dt_s * line(dof_ + o + k).head(dim_))
+                               .transpose();
+          if (o2) acc.head(dim_) += half_dt2 * line(2 * dof_ + o + k).head(dim_).transpose();
+          setLine(o + k, acc, left);
+        }
+      } else {
+        for (int k = 0; k < d; ++k) {
+          Vec<S, kMaxDim> acc;
+          acc.head(dim_) = (line(o + k).head(dim_) + dt_s * line(dof_ + o + k).head(dim_)).transpose();
+          if (o2) acc.head(dim_) += half_dt2 * line(2 * dof_ + o + k).head(dim_).transpose();
+          setLine(o + k, acc, left);
+        }
+      }
+      if (o2)
+        for (int k = 0; k < d; ++k) {
+          Vec<S, kMaxDim> acc;
+          acc.head(dim_) = (line(dof_ + o + k).head(dim_) + dt_s * line(2 * dof_ + o + k).head(dim_)).transpose();
+          setLine(dof_ + o + k, acc, left);
+        }
+    }
+  }
+  void setLine(int k, const Vec<S, kMaxDim>& v, bool left) {
+    if (left)
+      P_.row(k).head(dim_) = v.head(dim_).transpose();
+    else
+      P_.col(k).head(dim_) = v.head(dim_);
+  }
+
+  // The IMU's reading as duals over the coordinates on its path (idx: their state indices).
+  void evalImu(const ReferenceMotion<S>& ref, int i, S dyn_scale, D out[6], int idx[kK], int& n_act) const {
+    n_act = 0;
+    LinkMotion<D> m = referenceMotion<D>(ref);
+    for (int p = 0; p < path_len_[i]; ++p) {
+      const int j = path_[i][p];
+      const JointSpec<S>& js = spec_.joints[j];
+      const int d = dofOf(js.type), o = offset_[j];
+      JointCoords<D> c;
+      D* q[3] = {&c.q.x, &c.q.y, &c.q.z};
+      D* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
+      D* qdd[3] = {&c.qdd.x, &c.qdd.y, &c.qdd.z};
+      for (int k = 0; k < 3; ++k) *q[k] = *qd[k] = *qdd[k] = D(S(0));
+      for (int k = 0; k < d; ++k) {
+        idx[n_act] = o + k;
+        *q[k] = D::variable(x_(o + k), n_act++);
+        idx[n_act] = dof_ + o + k;
+        *qd[k] = D::variable(x_(dof_ + o + k), n_act++);
+        idx[n_act] = 2 * dof_ + o + k;
+        *qdd[k] = D::variable(x_(2 * dof_ + o + k), n_act++);
+      }
+      const Mat3<S> hat = js.type == JointType::kBall ? ball_hat_[j].toRotationMatrix() : Mat3<S>::Identity();
+      m = childMotion<D>(m, js, hat, c);
+    }
+    V3<D> g, a;
+    imuReading<D>(m, spec_.imus[i], g, a, dyn_scale);
+    out[0] = g.x;
+    out[1] = g.y;
+    out[2] = g.z;
+    out[3] = a.x;
+    out[4] = a.y;
+    out[5] = a.z;
+  }
+
+  static S smoothstep01(S v) {
+    v = std::min(S(1), std::max(S(0), v));
+    return v * v * (S(3) - S(2) * v);
+  }
+
+  void updateImu(const Sample& s, const ReferenceMotion<S>& ref, int i) {
+    const bool g_ok = usable((s.fresh[i] & 1) != 0, s.gyro_rad_s[i], params_.gyro_range_rad_s);
+    const bool a_ok = usable((s.fresh[i] & 2) != 0, s.accel_m_s2[i], params_.accel_range_m_s2);
+    if (!g_ok && !a_ok) return;
+    S w = S(0);
+    if (params_.quasi_static && g_ok && a_ok) {
+      const Vec3<S> b = x_.template segment<3>(biasIndex(i));
+      const S df = std::fabs(s.accel_m_s2[i].norm() - S(kGravity)) / params_.qs_force_tol_m_s2;
+      const S dw = (s.gyro_rad_s[i] - b).norm() / params_.qs_rate_tol_rad_s;
+      w = smoothstep01(S(1) - df) * smoothstep01(S(1) - dw);
+    }
+    qs_weight_[i] = w;
+    int idx[kK];
+    int n_act = 0;
+    D out[6];
+    evalImu(ref, i, S(1) - w, out, idx, n_act);
+    const StateVec x_prior = x_;
+    for (int r = 0; r < 6; ++r) {
+      if ((r < 3 && !g_ok) || (r >= 3 && !a_ok)) continue;
+      const S z = r < 3 ? s.gyro_rad_s[i](r) : s.accel_m_s2[i](r - 3);
+      S pred = out[r].v;
+      // the row h over (active coordinates, and the bias for gyro rows); the residual is taken at
+      // the prior and corrected by what the earlier rows moved (sequential processing)
+      S hx = S(0);
+      for (int a = 0; a < n_act; ++a) hx += out[r].d[a] * (x_(idx[a]) - x_prior(idx[a]));
+      int nz = n_act;
+      int hidx[kK + 1];
+      S hval[kK + 1];
+      for (int a = 0; a < n_act; ++a) {
+        hidx[a] = idx[a];
+        hval[a] = out[r].d[a];
+      }
+      if (r < 3) {
+        const int bi = biasIndex(i) + r;
+        pred += x_prior(bi);
+        hx += x_(bi) - x_prior(bi);
+        hidx[nz] = bi;
+        hval[nz++] = S(1);
+      }
+      const S var = r < 3 ? sq(params_.gyro_noise_rad_s) : sq(params_.accel_noise_m_s2);
+      scalarUpdate(hidx, hval, nz, z - pred - hx, var, params_.gate_sigma);
+    }
+    resetBalls();
+  }
+
+  // x += K y, P -= K h^T P for one scalar row h (sparse: nz entries), with an innovation gate.
+  bool scalarUpdate(const int* hidx, const S* hval, int nz, S y, S var, S gate) {
+    Vec<S, kMaxDim> ph;
+    ph.head(dim_).setZero();
+    for (int a = 0; a < nz; ++a) ph.head(dim_) += hval[a] * P_.col(hidx[a]).head(dim_);
+    S s = var;
+    for (int a = 0; a < nz; ++a) s += hval[a] * ph(hidx[a]);
+    if (!(s > S(0)) || !std::isfinite(y)) return false;
+    if (gate > S(0) && y * y > gate * gate * s) {
+      ++counters_.rows_gated;
+      return false;
+    }
+    const S inv = S(1) / s;
+    for (int r = 0; r < dim_; ++r) {
+      const S kr = ph(r) * inv;
+      x_(r) += kr * y;
+      for (int c = r; c < dim_; ++c) {
+        P_(r, c) -= kr * ph(c);
+        P_(c, r) = P_(r, c);
+      }
+    }
+    ++counters_.rows_used;
+    return true;
+  }
+
+  // Folds each ball joint's error into its quaternion; P's rows and columns of that error are
+  // transformed by G = I - [delta/2]x (the reset Jacobian of a right error).
+  void resetBalls() {
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      if (spec_.joints[j].type != JointType::kBall) continue;
+      const int o = offset_[j];
+      const Vec3<S> delta = x_.template segment<3>(o);
+      if (delta.squaredNorm() == S(0)) continue;
+      ball_hat_[j] = (ball_hat_[j] * quatExp(delta)).normalized();
+      x_.template segment<3>(o).setZero();
+      Mat3<S> G = Mat3<S>::Identity();
+      G(0, 1) = S(0.5) * delta.z();
+      G(0, 2) = -S(0.5) * delta.y();
+      G(1, 0) = -S(0.5) * delta.z();
+      G(1, 2) = S(0.5) * delta.x();
+      G(2, 0) = S(0.5) * delta.y();
+      G(2, 1) = -S(0.5) * delta.x();
+      Mat<S, 3, kMaxDim> rows;
+      rows.leftCols(dim_).noalias() = G.lazyProduct(P_.template middleRows<3>(o).leftCols(dim_));
+      P_.template middleRows<3>(o).leftCols(dim_) = rows.leftCols(dim_);
+      Mat<S, kMaxDim, 3> cols;
+      cols.topRows(dim_).noalias() = P_.template middleCols<3>(o).topRows(dim_).lazyProduct(G.transpose());
+      P_.template middleCols<3>(o).topRows(dim_) = cols.topRows(dim_);
+    }
+  }
+
+  // Quasi-static joints: zero relative rate and acceleration, weighted by min(w_child, w_parent)
+  // (the reference counts as quasi-static when its own rate and acceleration are small).
+  void zeroRateUpdates(const ReferenceMotion<S>& ref) {
+    S w_link[kMaxJoints + 1];
+    for (int l = 0; l <= spec_.n_joints; ++l) w_link[l] = S(0);
+    w_link[0] = smoothstep01(S(1) - ref.omega_rad_s.norm() / params_.qs_rate_tol_rad_s) *
+                smoothstep01(S(1) - ref.accel_m_s2.norm() / params_.qs_force_tol_m_s2);
+    for (int i = 0; i < spec_.n_imus; ++i)
+      w_link[spec_.imus[i].link] = std::max(w_link[spec_.imus[i].link], qs_weight_[i]);
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const S w = std::min(w_link[j + 1], w_link[spec_.joints[j].parent]);
+      if (w < S(1e-3)) continue;
+      for (int k = 0; k < dofOf(spec_.joints[j].type); ++k) {
+        const int ir = dof_ + offset_[j] + k, ia = 2 * dof_ + offset_[j] + k;
+        const S one = S(1);
+        if (scalarUpdate(&ir, &one, 1, -x_(ir), sq(params_.qs_zero_rate_sigma_rad_s) / w, S(0)))
+          ++counters_.zero_rate_rows;
+        if (params_.order == 2) scalarUpdate(&ia, &one, 1, -x_(ia), sq(params_.qs_zero_acc_sigma_rad_s2) / w, S(0));
+      }
+    }
+    resetBalls();
+  }
+
+  bool usable(bool fresh, const Vec3<S>& v, S range) {
+    if (!fresh) return false;
+    if (!v.allFinite()) {
+      ++counters_.nonfinite;
+      return false;
+    }
+    if (v.cwiseAbs().maxCoeff() >= range * (S(1) - params_.saturation_margin)) {
+      ++counters_.saturated;
+      return false;
+    }
+    return true;
+  }
+
+  void clampLimits() {
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const JointSpec<S>& js = spec_.joints[j];
+      if (js.type == JointType::kBall) continue;
+      for (int k = 0; k < dofOf(js.type); ++k)
+        if (js.q_min[k] < js.q_max[k]) x_(offset_[j] + k) = std::min(js.q_max[k], std::max(js.q_min[k], x_(offset_[j] + k)));
+    }
+  }
+
+  Spec spec_{};
+  Params3d<S> params_{};
+  int dof_ = 0, dim_ = 0;
+  int offset_[kMaxJoints] = {};
+  int path_[kMaxImus][kMaxJoints] = {};
+  int path_len_[kMaxImus] = {};
+  StateVec x_ = StateVec::Zero();
+  Cov P_ = Cov::Zero();
+  Eigen::Quaternion<S> ball_hat_[kMaxJoints];
+  Mat3<S> ball_step_[kMaxJoints];
+  S qs_weight_[kMaxImus] = {};
+  Counters3d counters_{};
+};
+
+}  // namespace linkfuse::est::c3d

@@ -1,0 +1,333 @@
+// The 3D chain filter (chain3d/): Jacobians by forward-mode differentiation against central
+// finite differences (the ball joints' quaternion error state included), the kinematics against a
+// brute-force forward-kinematics reference differentiated numerically in time, the filter on a
+// simulated motion, set-up errors and the no-heap guarantee.
+#include <doctest/doctest.h>
+
+#include <Eigen/Geometry>
+#include <cmath>
+#include <random>
+
+#include "../support/heap_counter.hpp"
+#include "../support/numdiff.hpp"
+#include "linkfuse/estimator/chain3d/ekf3d.hpp"
+
+using namespace linkfuse::est;
+using namespace linkfuse::est::c3d;
+
+namespace {
+
+// Reference -> ball (shoulder) -> two-axis (elbow) -> hinge (wrist), an IMU on each link: every
+// joint type, and a path of 6 coordinates.
+using Ekf = ChainEkf<3, 6, 3, 6, double>;
+using Spec = Ekf::Spec;
+
+Eigen::Matrix3d rotXYZ(double a, double b, double c) {
+  return (Eigen::AngleAxisd(a, Eigen::Vector3d::UnitX()) * Eigen::AngleAxisd(b, Eigen::Vector3d::UnitY()) *
+          Eigen::AngleAxisd(c, Eigen::Vector3d::UnitZ()))
+      .toRotationMatrix();
+}
+
+Spec armSpec() {
+  Spec s;
+  s.n_joints = 3;
+  s.joints[0].type = JointType::kBall;
+  s.joints[0].parent = 0;
+  s.joints[0].pos_parent_m << 0.05, -0.18, 0.35;
+  s.joints[0].R_parent_joint = rotXYZ(0.1, -0.2, 0.3);
+  s.joints[0].q0[0] = 1;
+  s.joints[1].type = JointType::kTwoAxis;
+  s.joints[1].parent = 1;
+  s.joints[1].pos_parent_m << 0.0, 0.0, -0.30;
+  s.joints[1].axis1 = Eigen::Vector3d(0.0, 1.0, 0.0);
+  s.joints[1].axis2 = Eigen::Vector3d(0.0, 0.0, 1.0);
+  s.joints[2].type = JointType::kHinge;
+  s.joints[2].parent = 2;
+  s.joints[2].pos_parent_m << 0.01, 0.0, -0.26;
+  s.joints[2].axis1 = Eigen::Vector3d(1.0, 0.0, 0.0);
+  s.n_imus = 3;
+  for (int i = 0; i < 3; ++i) s.imus[i].link = i + 1;
+  s.imus[0].pos_link_m << 0.03, 0.02, -0.15;
+  s.imus[0].R_link_sensor = rotXYZ(0.0, M_PI / 2, 0.2);
+  s.imus[1].pos_link_m << -0.02, 0.03, -0.18;
+  s.imus[1].R_link_sensor = rotXYZ(M_PI, 0.0, -0.4);
+  s.imus[2].pos_link_m << 0.0, 0.02, -0.05;
+  return s;
+}
+
+ReferenceMotion<double> movingReference() {
+  ReferenceMotion<double> r;
+  r.R_world_ref = rotXYZ(0.2, 0.1, -0.7);
+  r.pos_m << 0.4, -0.1, 1.2;
+  r.omega_rad_s << 0.3, -0.5, 1.1;
+  r.alpha_rad_s2 << 2.0, 1.0, -3.0;
+  r.accel_m_s2 << -30.0, 4.0, 2.0;
+  return r;
+}
+
+Eigen::Quaterniond quatExpD(const Eigen::Vector3d& v) {
+  const double a = v.norm();
+  if (a < 1e-12) return Eigen::Quaterniond::Identity();
+  return Eigen::Quaterniond(Eigen::AngleAxisd(a, v / a));
+}
+
+Eigen::Vector3d logSO3(const Eigen::Matrix3d& r) {
+  const Eigen::AngleAxisd aa(r);
+  return aa.angle() * aa.axis();
+}
+
+}  // namespace
+
+TEST_CASE("chain3d Jacobians: forward-mode derivatives match central differences, ball error state included") {
+  // GIVEN a ball/two-axis/hinge chain on a moving, rotated reference at a random state  WHEN the
+  // IMU predictions are differentiated  THEN every column (angles, rates, accelerations, biases,
+  // and the ball's right error delta applied as q <- q Exp(delta)) matches central differences.
+  Ekf ekf;
+  Params3d<double> p;
+  REQUIRE(ekf.setup(armSpec(), p) == SetupError::kOk);
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<double> u(-1.0, 1.0);
+  Ekf::StateVec x = Ekf::StateVec::Zero();
+  for (int k = 0; k < ekf.dim(); ++k) x(k) = u(rng) * (k < ekf.dof() ? 0.8 : k < 2 * ekf.dof() ? 3.0 : 20.0);
+  x.segment<3>(0).setZero();  // the ball's delta is 0 between updates
+  for (int k = 3 * ekf.dof(); k < ekf.dim(); ++k) x(k) = 0.01 * u(rng);
+  const Eigen::Quaterniond ball = Eigen::Quaterniond(0.8, 0.3, -0.4, 0.33).normalized();
+  ekf.setMean(x);
+  ekf.setBall(0, ball);
+  const auto ref = movingReference();
+  for (double dyn : {1.0, 0.3}) {
+    for (int i = 0; i < 3; ++i) {
+      Eigen::Matrix<double, 6, 1> h;
+      Eigen::Matrix<double, 6, Ekf::kMaxDim> H;
+      ekf.predictImu(ref, i, h, H, dyn);
+      constexpr int n = Ekf::kMaxDim;
+      auto f = [&](const Eigen::Matrix<double, n, 1>& xx) {
+        Ekf e = ekf;
+        Ekf::StateVec xm = xx;
+        const Eigen::Vector3d delta = xm.segment<3>(0);
+        xm.segment<3>(0).setZero();
+        e.setMean(xm);
+        e.setBall(0, ball * quatExpD(delta));
+        Eigen::Matrix<double, 6, 1> hh;
+        Eigen::Matrix<double, 6, Ekf::kMaxDim> HH;
+        e.predictImu(ref, i, hh, HH, dyn);
+        return hh;
+      };
+      const Eigen::Matrix<double, 6, n> num = linkfuse::test::centralDiff<6, n>(f, x, 1e-6);
+      INFO("imu " << i << " dyn " << dyn << " rel err " << linkfuse::test::relMaxError(H, num));
+      CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
+    }
+  }
+}
+
+TEST_CASE("chain3d kinematics match a brute-force forward-kinematics reference differentiated in time") {
+  // GIVEN joint trajectories (the ball a product of two time-varying rotations) on a reference
+  // that turns and accelerates  WHEN the chain kinematics get the coordinates and their rates
+  // THEN the gyro equals the body rate from R(t-h)^T R(t+h) of the brute-force pose product and
+  // the specific force equals the second difference of the brute-force sensor position minus g.
+  const Spec s = armSpec();
+  auto ball = [](double t) {
+    return (Eigen::AngleAxisd(0.7 * std::sin(1.3 * t), Eigen::Vector3d(0.6, 0.0, 0.8)) *
+            Eigen::AngleAxisd(0.5 * std::cos(2.1 * t), Eigen::Vector3d::UnitY()))
+        .toRotationMatrix();
+  };
+  auto q1 = [](double t) { return Eigen::Vector2d(0.9 * std::sin(1.7 * t) + 0.3, 0.4 * std::cos(2.9 * t)); };
+  auto q2 = [](double t) { return 0.6 * std::sin(3.1 * t); };
+  auto refR = [](double t) { return rotXYZ(0.3 * std::sin(t), 0.2 * t, -0.5 * std::cos(0.7 * t)); };
+  auto refP = [](double t) { return Eigen::Vector3d(2.0 * t * t, 0.3 * std::sin(2 * t), 1.0); };
+  // brute force: world pose of every link from the pose product
+  auto poses = [&](double t, Eigen::Matrix3d R[4], Eigen::Vector3d p[4]) {
+    R[0] = refR(t);
+    p[0] = refP(t);
+    const Eigen::Vector2d a = q1(t);
+    const Eigen::Matrix3d phi[3] = {
+        ball(t),
+        (Eigen::AngleAxisd(a(0), s.joints[1].axis1) * Eigen::AngleAxisd(a(1), s.joints[1].axis2)).toRotationMatrix(),
+        Eigen::AngleAxisd(q2(t), s.joints[2].axis1).toRotationMatrix()};
+    for (int j = 0; j < 3; ++j) {
+      const int par = s.joints[j].parent;
+      p[j + 1] = p[par] + R[par] * s.joints[j].pos_parent_m;
+      R[j + 1] = R[par] * s.joints[j].R_parent_joint * phi[j];
+    }
+  };
+  const double h = 1e-4;
+  double worst_g = 0, worst_a = 0;
+  for (double t : {0.1, 0.77, 1.9}) {
+    Eigen::Matrix3d Rm[4], R0[4], Rp[4];
+    Eigen::Vector3d pm[4], p0[4], pp[4];
+    poses(t - h, Rm, pm);
+    poses(t, R0, p0);
+    poses(t + h, Rp, pp);
+    // the reference's motion, numerically
+    ReferenceMotion<double> ref;
+    ref.R_world_ref = R0[0];
+    ref.pos_m = p0[0];
+    ref.omega_rad_s = R0[0] * logSO3(Rm[0].transpose() * Rp[0]) / (2 * h);
+    {
+      Eigen::Matrix3d Rmm[4], Rpp[4];
+      Eigen::Vector3d a_[4], b_[4];
+      poses(t - 2 * h, Rmm, a_);
+      poses(t + 2 * h, Rpp, b_);
+      const Eigen::Vector3d wm = Rm[0] * logSO3(Rmm[0].transpose() * R0[0]) / (2 * h);
+      const Eigen::Vector3d wp = Rp[0] * logSO3(R0[0].transpose() * Rpp[0]) / (2 * h);
+      ref.alpha_rad_s2 = (wp - wm) / (2 * h);
+    }
+    ref.accel_m_s2 = (pp[0] - 2 * p0[0] + pm[0]) / (h * h);
+    // joint coordinates and rates for the chain kinematics
+    JointCoords<double> c[3];
+    const double hh = 1e-4;
+    auto ballRate = [&](double tt) {
+      return Eigen::Vector3d(logSO3(ball(tt - hh).transpose() * ball(tt + hh)) / (2 * hh));
+    };
+    const Eigen::Vector3d w = ballRate(t), wd = (ballRate(t + hh) - ballRate(t - hh)) / (2 * hh);
+    c[0].q = {0, 0, 0};
+    c[0].qd = {w.x(), w.y(), w.z()};
+    c[0].qdd = {wd.x(), wd.y(), wd.z()};
+    const Eigen::Vector2d a = q1(t), ad = (q1(t + hh) - q1(t - hh)) / (2 * hh),
+                          add = (q1(t + hh) - 2 * q1(t) + q1(t - hh)) / (hh * hh);
+    c[1].q = {a(0), a(1), 0};
+    c[1].qd = {ad(0), ad(1), 0};
+    c[1].qdd = {add(0), add(1), 0};
+    c[2].q = {q2(t), 0, 0};
+    c[2].qd = {(q2(t + hh) - q2(t - hh)) / (2 * hh), 0, 0};
+    c[2].qdd = {(q2(t + hh) - 2 * q2(t) + q2(t - hh)) / (hh * hh), 0, 0};
+    LinkMotion<double> m[4];
+    m[0] = referenceMotion<double>(ref);
+    for (int j = 0; j < 3; ++j)
+      m[j + 1] = childMotion<double>(m[s.joints[j].parent], s.joints[j], j == 0 ? ball(t) : Eigen::Matrix3d::Identity(), c[j]);
+    for (int i = 0; i < 3; ++i) {
+      const int l = s.imus[i].link;
+      V3<double> g, f;
+      imuReading<double>(m[l], s.imus[i], g, f);
+      const Eigen::Matrix3d Rs = s.imus[i].R_link_sensor;
+      const Eigen::Vector3d w_body = logSO3(Rm[l].transpose() * Rp[l]) / (2 * h);
+      const Eigen::Vector3d g_ref = Rs.transpose() * w_body;
+      auto sensorPos = [&](const Eigen::Matrix3d* R, const Eigen::Vector3d* p) { return Eigen::Vector3d(p[l] + R[l] * s.imus[i].pos_link_m); };
+      const Eigen::Vector3d acc = (sensorPos(Rp, pp) - 2 * sensorPos(R0, p0) + sensorPos(Rm, pm)) / (h * h);
+      const Eigen::Vector3d f_ref = Rs.transpose() * R0[l].transpose() * (acc - Eigen::Vector3d(0, 0, -kGravity));
+      worst_g = std::max(worst_g, (Eigen::Vector3d(g.x, g.y, g.z) - g_ref).cwiseAbs().maxCoeff());
+      worst_a = std::max(worst_a, (Eigen::Vector3d(f.x, f.y, f.z) - f_ref).cwiseAbs().maxCoeff());
+      // positions too
+      const Eigen::Vector3d pos = Eigen::Vector3d(m[l].pos.x, m[l].pos.y, m[l].pos.z);
+      CHECK((pos - p0[l]).norm() < 1e-12);
+    }
+  }
+  INFO("worst gyro error " << worst_g << " rad/s, worst specific-force error " << worst_a << " m/s^2");
+  CHECK(worst_g < 1e-6);
+  CHECK(worst_a < 1e-4);  // second differences at h = 1e-4 of positions ~1 m (measured 2e-7)
+}
+
+namespace {
+// Readings of a chain at rest on a fixed reference: gravity and the biases, with noise.
+Ekf::Sample restSample(const Ekf& e, const Eigen::Vector3d bias[3], std::mt19937& rng, double sg, double sa) {
+  std::normal_distribution<double> n01(0.0, 1.0);
+  Ekf::Sample s;
+  LinkMotion<double> m[4];
+  m[0] = referenceMotion<double>(ReferenceMotion<double>{});
+  const Spec& sp = e.spec();
+  for (int j = 0; j < sp.n_joints; ++j) {
+    JointCoords<double> c;
+    const JointSpec<double>& js = sp.joints[j];
+    c.q = {js.q0[0], js.q0[1], 0};
+    if (js.type == JointType::kBall) c.q = {0, 0, 0};
+    c.qd = c.qdd = {0, 0, 0};
+    const Eigen::Matrix3d hat = js.type == JointType::kBall
+                                    ? Eigen::Quaterniond(js.q0[0], js.q0[1], js.q0[2], js.q0[3]).normalized().toRotationMatrix()
+                                    : Eigen::Matrix3d::Identity();
+    m[j + 1] = childMotion<double>(m[js.parent], js, hat, c);
+  }
+  for (int i = 0; i < sp.n_imus; ++i) {
+    V3<double> g, f;
+    imuReading<double>(m[sp.imus[i].link], sp.imus[i], g, f);
+    s.gyro_rad_s[i] = Eigen::Vector3d(g.x, g.y, g.z) + bias[i] + sg * Eigen::Vector3d(n01(rng), n01(rng), n01(rng));
+    s.accel_m_s2[i] = Eigen::Vector3d(f.x, f.y, f.z) + sa * Eigen::Vector3d(n01(rng), n01(rng), n01(rng));
+    s.fresh[i] = 3;
+  }
+  return s;
+}
+}  // namespace
+
+TEST_CASE("chain3d at rest: the quasi-static mode holds the pose and the gyro biases become observable") {
+  // GIVEN a resting chain with unknown gyro biases of 0.5-1 deg/s  WHEN 3 s of readings are
+  // fused  THEN with the quasi-static mode the biases are learned to < 0.05 deg/s and the joints
+  // stay within 0.2 deg; without it (and with the same data) the rates wander more and the biases
+  // are learned worse.
+  auto run = [](bool qs, double& bias_err_dps, double& angle_err_deg) {
+    Spec s = armSpec();
+    s.joints[0].q0[0] = 0.9;
+    s.joints[0].q0[1] = 0.2;
+    s.joints[0].q0[2] = -0.3;
+    s.joints[0].q0[3] = 0.1;
+    s.joints[1].q0[0] = 0.7;
+    s.joints[1].q0[1] = -0.2;
+    s.joints[2].q0[0] = 0.3;
+    Params3d<double> p;
+    p.quasi_static = qs;
+    Ekf ekf;
+    REQUIRE(ekf.setup(s, p) == SetupError::kOk);
+    const Eigen::Vector3d bias[3] = {{0.012, -0.009, 0.015}, {-0.017, 0.01, 0.008}, {0.009, 0.014, -0.011}};
+    std::mt19937 rng(11);
+    const ReferenceMotion<double> ref;
+    const double sg = p.gyro_noise_rad_s, sa = p.accel_noise_m_s2;
+    for (int k = 0; k < 3000; ++k) ekf.step(restSample(ekf, bias, rng, sg, sa), ref, 1e-3);
+    bias_err_dps = 0;
+    for (int i = 0; i < 3; ++i)
+      bias_err_dps = std::max(bias_err_dps, (ekf.x().segment<3>(3 * ekf.dof() + 3 * i) - bias[i]).cwiseAbs().maxCoeff() * 180 / M_PI);
+    const Eigen::Quaterniond q0 = Eigen::Quaterniond(0.9, 0.2, -0.3, 0.1).normalized();
+    angle_err_deg = ekf.ballQuaternion(0).angularDistance(q0) * 180 / M_PI;
+    for (int k = 0; k < 3; ++k)
+      angle_err_deg = std::max(angle_err_deg, std::fabs(ekf.x()(3 + k) - (k == 0 ? 0.7 : k == 1 ? -0.2 : 0.3)) * 180 / M_PI);
+  };
+  double b_qs, a_qs, b_no, a_no;
+  run(true, b_qs, a_qs);
+  run(false, b_no, a_no);
+  INFO("quasi-static: bias err " << b_qs << " dps, angle err " << a_qs << " deg; without: " << b_no << ", " << a_no);
+  CHECK(b_qs < 0.05);
+  CHECK(a_qs < 0.2);
+  CHECK(b_qs < b_no);
+}
+
+TEST_CASE("chain3d set-up refuses inconsistent chains with a reason") {
+  Params3d<double> p;
+  Ekf ekf;
+  Spec s = armSpec();
+  s.joints[1].parent = 3;
+  CHECK(ekf.setup(s, p) == SetupError::kBadParent);
+  s = armSpec();
+  s.joints[1].axis2 = s.joints[1].axis1;
+  CHECK(ekf.setup(s, p) == SetupError::kBadAxis);
+  s = armSpec();
+  s.joints[2].axis1 = Eigen::Vector3d(1.0, 1.0, 0.0);
+  CHECK(ekf.setup(s, p) == SetupError::kBadAxis);
+  s = armSpec();
+  s.imus[0].link = 0;
+  CHECK(ekf.setup(s, p) == SetupError::kBadImuLink);
+  // a path with more coordinates than the build allows
+  ChainEkf<3, 7, 3, 5, double> small;
+  ChainEkf<3, 7, 3, 5, double>::Spec s2;
+  s2.n_joints = 3;
+  for (int j = 0; j < 3; ++j) s2.joints[j].parent = j;
+  s2.joints[0].type = JointType::kBall;
+  s2.joints[0].q0[0] = 1;
+  s2.joints[1].type = JointType::kTwoAxis;
+  s2.joints[1].axis2 = Eigen::Vector3d::UnitY();
+  s2.n_imus = 1;
+  s2.imus[0].link = 3;
+  CHECK(small.setup(s2, p) == SetupError::kPathTooLong);
+  p.order = 3;
+  CHECK(ekf.setup(armSpec(), p) == SetupError::kBadParams);
+}
+
+TEST_CASE("chain3d step() runs without the heap") {
+  Ekf ekf;
+  Params3d<double> p;
+  REQUIRE(ekf.setup(armSpec(), p) == SetupError::kOk);
+  const Eigen::Vector3d bias[3] = {Eigen::Vector3d::Zero(), Eigen::Vector3d::Zero(), Eigen::Vector3d::Zero()};
+  std::mt19937 rng(1);
+  const auto sample = restSample(ekf, bias, rng, 0.01, 0.05);
+  const auto ref = movingReference();
+  const std::size_t before = linkfuse::test::heapAllocations();
+  for (int k = 0; k < 50; ++k) ekf.step(sample, ref, 1e-3);
+  CHECK(linkfuse::test::heapAllocations() == before);
+  CHECK(ekf.counters().steps == 50);
+}
