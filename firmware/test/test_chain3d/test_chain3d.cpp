@@ -263,6 +263,7 @@ TEST_CASE("chain3d at rest: the quasi-static mode holds the pose and the gyro bi
     s.joints[2].q0[0] = 0.3;
     Params3d<double> p;
     p.quasi_static = qs;
+    p.rest_zeroing = false;  // the quasi-static mode on its own (the rest phase has its own test)
     Ekf ekf;
     REQUIRE(ekf.setup(s, p) == SetupError::kOk);
     const Eigen::Vector3d bias[3] = {{0.012, -0.009, 0.015}, {-0.017, 0.01, 0.008}, {0.009, 0.014, -0.011}};
@@ -285,6 +286,42 @@ TEST_CASE("chain3d at rest: the quasi-static mode holds the pose and the gyro bi
   CHECK(b_qs < 0.05);
   CHECK(a_qs < 0.2);
   CHECK(b_qs < b_no);
+}
+
+TEST_CASE("chain3d rest phase: gyro biases and accelerometer offsets from the rest before the first motion") {
+  // GIVEN 1 s at rest with gyro biases and accelerometer offsets (BNO055-sized: ~1 dps, ~40 mg)
+  // WHEN the first motion sample arrives  THEN the biases are the rest means (within 4 sigma of a
+  // mean of that many noisy samples) and
+  // each offset is the mean minus what the known pose predicts (< 0.005 m/s^2); the pose has not
+  // been tilted towards the offsets while resting (the accelerometer rows wait for the offsets).
+  Spec s = armSpec();
+  s.joints[1].q0[0] = 0.5;
+  Params3d<double> p;
+  Ekf ekf;
+  REQUIRE(ekf.setup(s, p) == SetupError::kOk);
+  const Eigen::Vector3d bias[3] = {{0.012, -0.009, 0.015}, {-0.017, 0.01, 0.008}, {0.009, 0.014, -0.011}};
+  const Eigen::Vector3d offset[3] = {{0.3, -0.2, 0.4}, {-0.35, 0.25, 0.1}, {0.2, 0.3, -0.3}};
+  std::mt19937 rng(4);
+  const ReferenceMotion<double> ref;
+  for (int k = 0; k < 1000; ++k) {
+    auto smp = restSample(ekf, bias, rng, p.gyro_noise_rad_s, p.accel_noise_m_s2);
+    for (int i = 0; i < 3; ++i) smp.accel_m_s2[i] += offset[i];
+    ekf.step(smp, ref, 1e-3);
+  }
+  CHECK_FALSE(ekf.counters().rest_done);
+  auto moving = restSample(ekf, bias, rng, p.gyro_noise_rad_s, p.accel_noise_m_s2);
+  moving.gyro_rad_s[2] += Eigen::Vector3d(0.5, 0.0, 0.0);
+  ekf.step(moving, ref, 1e-3);
+  REQUIRE(ekf.counters().rest_done);
+  CHECK(ekf.counters().rest_samples >= 600);  // the last 200-400 samples are held back
+  double b_err = 0, o_err = 0;
+  for (int i = 0; i < 3; ++i) {
+    b_err = std::max(b_err, (ekf.x().segment<3>(3 * ekf.dof() + 3 * i) - bias[i]).cwiseAbs().maxCoeff());
+    o_err = std::max(o_err, (ekf.accelOffset(i) - offset[i]).cwiseAbs().maxCoeff());
+  }
+  INFO("bias error " << b_err * 180 / M_PI << " dps, offset error " << o_err << " m/s^2");
+  CHECK(b_err < 4 * p.gyro_noise_rad_s / std::sqrt(double(ekf.counters().rest_samples)));
+  CHECK(o_err < 0.005);
 }
 
 TEST_CASE("chain3d set-up refuses inconsistent chains with a reason") {

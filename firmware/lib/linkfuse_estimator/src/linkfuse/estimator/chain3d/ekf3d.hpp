@@ -15,11 +15,12 @@
 //   accel  = R_s^T R_c^T (a_sensor - g)     (dynamic measurement fusion in 3D: centripetal and
 //                                            tangential terms from the joint rates/accelerations)
 // with Jacobians by forward-mode differentiation of the kinematics (kinematics.hpp, dual.hpp).
-// Quasi-static mode: an IMU whose |f| is near g and whose rate is low gets a weight w in [0, 1]
-// (smoothstep of both); its accelerometer model keeps (1 - w) of the motion terms (w = 1: pure
-// gravity, an inclination correction), and a joint whose child and parent are both quasi-static
-// gets zero-rate and zero-acceleration pseudo-measurements with variance sigma^2 / w, so the
-// switch is smooth.
+// Quasi-static mode: an IMU whose |f| is near g and whose rate is low, for a while (a turning
+// point is not a quasi-static phase), on a reference that is not accelerating, gets a weight w in
+// [0, 1] (smoothstep of each condition); its accelerometer model keeps (1 - w) of the motion terms
+// (w = 1: pure gravity, an inclination correction), and a joint whose child and parent are both
+// still (the same weight with a rate tolerance near the gyro noise) gets zero-rate and
+// zero-acceleration pseudo-measurements with variance sigma^2 / w, so the switch is smooth.
 //
 // No heap: every array is sized by the template maxima; no exceptions: setup() returns a code.
 #pragma once
@@ -51,12 +52,23 @@ enum class SetupError : std::uint8_t {
 template <typename S>
 struct Params3d {
   int order = 2;                      // 2: constant acceleration; 1: constant rate
-  S jerk_psd = S(2e3);                // rad^2/s^5 per coordinate (order 2)
+  S jerk_psd = S(1e5);                // rad^2/s^5 per coordinate (order 2); the benchmark's tuning
   S accel_psd = S(50);                // rad^2/s^3 per coordinate (order 1)
   // BNO055 per-sample noise at 1 kHz from the datasheet densities (gyro 0.014 dps/sqrt(Hz),
   // accelerometer 150 ug/sqrt(Hz), Table 3-4/3-5), the same figures as the planar filter's.
   S gyro_noise_rad_s = S(0.014 * M_PI / 180.0 * 22.4);
   S accel_noise_m_s2 = S(150e-6 * 9.80665 * 22.4);
+  // Errors proportional to the reading (BNO055 sensitivity tolerance +-1 % and cross-axis
+  // sensitivity +-1 %, Table 3-4/3-5, plus 0.5 deg of mounting): per row the variance is
+  // noise^2 + (k |reading|)^2, so fast motion does not turn a 1 % scale error into a 6-sigma
+  // innovation that the gate throws away.
+  S gyro_rel_error = S(0.015);
+  S accel_rel_error = S(0.015);
+  // What the rigid-body accelerometer model leaves out (mount and strap compliance, the sensor's
+  // bandwidth lag in a whip, the kinematic process model's own error), in quadrature with the
+  // noise, scaled by (1 - w) with the quasi-static weight w (at rest there is no motion to miss);
+  // tuned by the 3D benchmark (linkfuse bench chain3d).
+  S accel_model_sigma_m_s2 = S(0.5);
   S gyro_range_rad_s = S(2000.0 * M_PI / 180.0);
   S accel_range_m_s2 = S(16 * 9.80665);
   S saturation_margin = S(0.02);
@@ -72,7 +84,22 @@ struct Params3d {
   S qs_force_tol_m_s2 = S(0.6);  // | |f| - g | below this counts as quasi-static
   S qs_rate_tol_rad_s = S(0.3);  // |omega - b| below this
   S qs_zero_rate_sigma_rad_s = S(0.01);
+  // The zero-rate rows need the link to be still, not just slow: |omega - b| below this (about
+  // 5 sigma of the BNO055's per-sample gyro noise at 1 kHz, 0.0068 rad/s).
+  S qs_zero_rate_tol_rad_s = S(0.035);
   S qs_zero_acc_sigma_rad_s2 = S(0.2);
+  // The conditions must hold this many consecutive samples before the weight starts to rise
+  // (over as many again): a swing's turning point has zero rate for an instant but a large
+  // angular acceleration, and must not read as a quasi-static phase.
+  int qs_hold_samples = 100;
+  // Rest phase (as the planar filter's): while every gyro reads below rest_rate_threshold the
+  // readings are averaged; at the first motion (after at least rest_min_samples) the gyro biases
+  // are set from the mean and each accelerometer's offset from its mean minus the reading the
+  // known initial pose predicts (it also takes up the mounting tilt). The pose must be known at
+  // rest: q0 from the rig file or from the optical system's first frames.
+  bool rest_zeroing = true;
+  S rest_rate_threshold_rad_s = S(0.05);
+  int rest_min_samples = 200;
 };
 
 template <int kMaxImus, typename S>
@@ -84,6 +111,8 @@ struct Sample3d {
 
 struct Counters3d {
   std::uint32_t steps = 0, rows_used = 0, rows_gated = 0, saturated = 0, zero_rate_rows = 0, nonfinite = 0;
+  std::uint32_t rest_samples = 0;
+  bool rest_done = false;
 };
 
 template <int kMaxJoints, int kMaxDof, int kMaxImus, int kMaxPathDof, typename S = float>
@@ -125,6 +154,7 @@ class ChainEkf {
       }
       if (path_dof > kMaxPathDof) return SetupError::kPathTooLong;
       path_len_[i] = len;
+      path_coords_[i] = 3 * path_dof;
       int k = len;
       for (int l = link; l != 0; l = spec.joints[l - 1].parent) path_[i][--k] = l - 1;
     }
@@ -156,6 +186,18 @@ class ChainEkf {
     for (int k = 3 * dof_; k < dim_; ++k)
       P_(k, k) = params_.estimate_gyro_bias ? sq(params_.sigma0_gyro_bias_rad_s) : S(0);
     for (int j = 0; j < kMaxJoints; ++j) ball_step_[j].setIdentity();
+    for (int i = 0; i < kMaxImus; ++i) {
+      rest_gyro_[i].setZero();
+      rest_accel_[i].setZero();
+      accel_offset_[i].setZero();
+      block_gyro_[i].setZero();
+      block_accel_[i].setZero();
+      pend_gyro_[i].setZero();
+      pend_accel_[i].setZero();
+    }
+    block_n_ = 0;
+    have_pending_ = false;
+    for (int i = 0; i < kMaxImus; ++i) qs_count_[i] = 0;
     counters_ = Counters3d{};
   }
 
@@ -217,10 +259,92 @@ class ChainEkf {
   }
 
   void update(const Sample& s, const ReferenceMotion<S>& ref) {
-    for (int i = 0; i < spec_.n_imus; ++i) qs_weight_[i] = S(0);
+    if (params_.rest_zeroing && !counters_.rest_done) restStep(s, ref);
+    for (int i = 0; i < spec_.n_imus; ++i) qs_weight_[i] = zaru_weight_[i] = S(0);
     for (int i = 0; i < spec_.n_imus; ++i) updateImu(s, ref, i);
     if (params_.quasi_static) zeroRateUpdates(ref);
   }
+
+  // Accumulates rest readings; at the first motion applies them (see Params3d::rest_zeroing).
+  // Readings go into blocks of kRestBlock samples, and a block counts only once the next one is
+  // at rest too: a motion that starts smoothly reads below the threshold for a while, and those
+  // samples must not enter the means (they would bias the gyro by a fraction of the threshold).
+  void restStep(const Sample& s, const ReferenceMotion<S>& ref) {
+    bool at_rest = true;
+    for (int i = 0; i < spec_.n_imus; ++i) {
+      if ((s.fresh[i] & 3) != 3 || !s.gyro_rad_s[i].allFinite() || !s.accel_m_s2[i].allFinite()) return;
+      at_rest = at_rest && s.gyro_rad_s[i].norm() < params_.rest_rate_threshold_rad_s;
+    }
+    if (at_rest) {
+      for (int i = 0; i < spec_.n_imus; ++i) {
+        block_gyro_[i] += s.gyro_rad_s[i];
+        block_accel_[i] += s.accel_m_s2[i];
+      }
+      if (++block_n_ == kRestBlock) {
+        if (have_pending_)
+          for (int i = 0; i < spec_.n_imus; ++i) {
+            rest_gyro_[i] += pend_gyro_[i];
+            rest_accel_[i] += pend_accel_[i];
+          }
+        counters_.rest_samples += have_pending_ ? kRestBlock : 0;
+        for (int i = 0; i < spec_.n_imus; ++i) {
+          pend_gyro_[i] = block_gyro_[i];
+          pend_accel_[i] = block_accel_[i];
+          block_gyro_[i].setZero();
+          block_accel_[i].setZero();
+        }
+        have_pending_ = true;
+        block_n_ = 0;
+      }
+      return;
+    }
+    counters_.rest_done = true;
+    const int n = int(counters_.rest_samples);
+    if (n < params_.rest_min_samples) return;
+    // what the IMUs read at rest: the pose now, nothing moving (this sample's reference already
+    // moves: it is the first of the motion)
+    ReferenceMotion<S> still = ref;
+    still.omega_rad_s.setZero();
+    still.alpha_rad_s2.setZero();
+    still.accel_m_s2.setZero();
+    // the pose is the known initial one (q0), nothing moves: what the gyros integrated while the
+    // biases were unknown is dropped, as in the planar filter
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const JointSpec<S>& js = spec_.joints[j];
+      if (js.type == JointType::kBall)
+        ball_hat_[j] = Eigen::Quaternion<S>(js.q0[0], js.q0[1], js.q0[2], js.q0[3]).normalized();
+      for (int k = 0; k < dofOf(js.type); ++k) x_(offset_[j] + k) = js.type == JointType::kBall ? S(0) : js.q0[k];
+    }
+    for (int k = 0; k < 3 * dof_; ++k) {
+      P_.row(k).head(dim_).setZero();
+      P_.col(k).head(dim_).setZero();
+      x_(k) = k < dof_ ? x_(k) : S(0);
+    }
+    for (int k = 0; k < dof_; ++k) {
+      P_(k, k) = sq(params_.sigma0_q_rad);
+      P_(dof_ + k, dof_ + k) = sq(params_.sigma0_rate_rad_s);
+      P_(2 * dof_ + k, 2 * dof_ + k) = params_.order == 2 ? sq(params_.sigma0_acc_rad_s2) : S(0);
+    }
+    for (int i = 0; i < spec_.n_imus; ++i) {
+      Vec<S, 6> h;
+      Mat<S, 6, kMaxDim> H;
+      const StateVec keep = x_;
+      x_.template segment<3>(biasIndex(i)).setZero();
+      predictImu(still, i, h, H);
+      x_ = keep;
+      if (params_.estimate_gyro_bias) {
+        x_.template segment<3>(biasIndex(i)) = rest_gyro_[i] / S(n) - h.template head<3>();
+        for (int r = 0; r < 3; ++r) {
+          const int k = biasIndex(i) + r;
+          P_.row(k).head(dim_).setZero();
+          P_.col(k).head(dim_).setZero();
+          P_(k, k) = sq(params_.gyro_noise_rad_s) / S(n) + sq(params_.gyro_bias_rw_rad_s_sqrt_s) * S(n) * S(1e-3);
+        }
+      }
+      accel_offset_[i] = rest_accel_[i] / S(n) - h.template tail<3>();
+    }
+  }
+  const Vec3<S>& accelOffset(int imu) const { return accel_offset_[imu]; }
 
   // --- outputs -----------------------------------------------------------------------------
   int dof() const { return dof_; }
@@ -245,14 +369,12 @@ class ChainEkf {
   // For tests and the offline tools: the predicted IMU reading and its Jacobian over the whole
   // state (rows: gyro xyz, accel xyz), at the current state.
   void predictImu(const ReferenceMotion<S>& ref, int i, Vec<S, 6>& h, Mat<S, 6, kMaxDim>& H, S dyn_scale = S(1)) const {
-    int idx[kK];
-    int n_act = 0;
-    D out[6];
-    evalImu(ref, i, dyn_scale, out, idx, n_act);
+    ImuLin L;
+    evalImu(ref, i, dyn_scale, L);
     H.setZero();
     for (int r = 0; r < 6; ++r) {
-      h(r) = out[r].v;
-      for (int a = 0; a < n_act; ++a) H(r, idx[a]) = out[r].d[a];
+      h(r) = L.v[r];
+      for (int a = 0; a < L.n; ++a) H(r, L.idx[a]) = L.d[r][a];
     }
     for (int r = 0; r < 3; ++r) {
       h(r) += x_(biasIndex(i) + r);
@@ -326,38 +448,60 @@ class ChainEkf {
       P_.col(k).head(dim_) = v.head(dim_);
   }
 
-  // The IMU's reading as duals over the coordinates on its path (idx: their state indices).
-  void evalImu(const ReferenceMotion<S>& ref, int i, S dyn_scale, D out[6], int idx[kK], int& n_act) const {
-    n_act = 0;
-    LinkMotion<D> m = referenceMotion<D>(ref);
+  // The IMU's reading and its derivatives over the coordinates on its path (idx: their state
+  // indices). Short paths use duals with fewer directions: the cost of every operation scales
+  // with the number of directions, and most IMUs sit close to the reference.
+  struct ImuLin {
+    S v[6];
+    S d[6][kK];
+    int idx[kK];
+    int n = 0;
+  };
+  static constexpr int kKSmall = 3 * ((kMaxPathDof + 1) / 2);
+  void evalImu(const ReferenceMotion<S>& ref, int i, S dyn_scale, ImuLin& L) const {
+    if (path_coords_[i] <= kKSmall)
+      evalImuT<kKSmall>(ref, i, dyn_scale, L);
+    else
+      evalImuT<kK>(ref, i, dyn_scale, L);
+  }
+  template <int KU>
+  void evalImuT(const ReferenceMotion<S>& ref, int i, S dyn_scale, ImuLin& L) const {
+    using DU = Dual<S, KU>;
+    int n_act = 0;
+    LinkMotion<DU> m = referenceMotion<DU>(ref);
     for (int p = 0; p < path_len_[i]; ++p) {
       const int j = path_[i][p];
       const JointSpec<S>& js = spec_.joints[j];
       const int d = dofOf(js.type), o = offset_[j];
-      JointCoords<D> c;
-      D* q[3] = {&c.q.x, &c.q.y, &c.q.z};
-      D* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
-      D* qdd[3] = {&c.qdd.x, &c.qdd.y, &c.qdd.z};
-      for (int k = 0; k < 3; ++k) *q[k] = *qd[k] = *qdd[k] = D(S(0));
+      JointCoords<DU> c;
+      DU* q[3] = {&c.q.x, &c.q.y, &c.q.z};
+      DU* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
+      DU* qdd[3] = {&c.qdd.x, &c.qdd.y, &c.qdd.z};
+      for (int k = 0; k < 3; ++k) *q[k] = *qd[k] = *qdd[k] = DU(S(0));
       for (int k = 0; k < d; ++k) {
-        idx[n_act] = o + k;
-        *q[k] = D::variable(x_(o + k), n_act++);
-        idx[n_act] = dof_ + o + k;
-        *qd[k] = D::variable(x_(dof_ + o + k), n_act++);
-        idx[n_act] = 2 * dof_ + o + k;
-        *qdd[k] = D::variable(x_(2 * dof_ + o + k), n_act++);
+        L.idx[n_act] = o + k;
+        *q[k] = DU::variable(x_(o + k), n_act++);
+        L.idx[n_act] = dof_ + o + k;
+        *qd[k] = DU::variable(x_(dof_ + o + k), n_act++);
+        L.idx[n_act] = 2 * dof_ + o + k;
+        *qdd[k] = DU::variable(x_(2 * dof_ + o + k), n_act++);
       }
       const Mat3<S> hat = js.type == JointType::kBall ? ball_hat_[j].toRotationMatrix() : Mat3<S>::Identity();
-      m = childMotion<D>(m, js, hat, c);
+      m = childMotion<DU>(m, js, hat, c);
     }
-    V3<D> g, a;
-    imuReading<D>(m, spec_.imus[i], g, a, dyn_scale);
-    out[0] = g.x;
-    out[1] = g.y;
-    out[2] = g.z;
-    out[3] = a.x;
-    out[4] = a.y;
-    out[5] = a.z;
+    V3<DU> g, a;
+    imuReading<DU>(m, spec_.imus[i], g, a, dyn_scale);
+    const DU* out[6] = {&g.x, &g.y, &g.z, &a.x, &a.y, &a.z};
+    for (int r = 0; r < 6; ++r) {
+      L.v[r] = out[r]->v;
+      for (int k = 0; k < n_act; ++k) L.d[r][k] = out[r]->d[k];
+    }
+    L.n = n_act;
+  }
+
+  S referenceQuasiStatic(const ReferenceMotion<S>& ref) const {
+    return smoothstep01(S(1) - ref.omega_rad_s.norm() / params_.qs_rate_tol_rad_s) *
+           smoothstep01(S(1) - ref.accel_m_s2.norm() / params_.qs_force_tol_m_s2);
   }
 
   static S smoothstep01(S v) {
@@ -372,30 +516,42 @@ class ChainEkf {
     S w = S(0);
     if (params_.quasi_static && g_ok && a_ok) {
       const Vec3<S> b = x_.template segment<3>(biasIndex(i));
-      const S df = std::fabs(s.accel_m_s2[i].norm() - S(kGravity)) / params_.qs_force_tol_m_s2;
+      const S df = std::fabs((s.accel_m_s2[i] - accel_offset_[i]).norm() - S(kGravity)) / params_.qs_force_tol_m_s2;
       const S dw = (s.gyro_rad_s[i] - b).norm() / params_.qs_rate_tol_rad_s;
       w = smoothstep01(S(1) - df) * smoothstep01(S(1) - dw);
+      qs_count_[i] = (df < S(1) && dw < S(1)) ? qs_count_[i] + 1 : 0;
+      const int hold = std::max(1, params_.qs_hold_samples);
+      w *= smoothstep01(S(qs_count_[i] - hold) / S(hold));
+      w *= referenceQuasiStatic(ref);  // the reference's own acceleration is no motion to drop
+      zaru_weight_[i] = w * smoothstep01(S(1) - (s.gyro_rad_s[i] - b).norm() / params_.qs_zero_rate_tol_rad_s);
     }
     qs_weight_[i] = w;
-    int idx[kK];
-    int n_act = 0;
-    D out[6];
-    evalImu(ref, i, S(1) - w, out, idx, n_act);
+    // While the rest phase collects, the pose is the known initial one and the accelerometers'
+    // offsets are not known yet: their rows would tilt the pose towards the offsets (which the
+    // rest then could not see). The gyro rows and the zero-rate rows still run.
+    const bool use_accel = a_ok && !(params_.rest_zeroing && !counters_.rest_done);
+    if (!g_ok && !use_accel) return;
+    ImuLin L;
+    evalImu(ref, i, S(1) - w, L);
+    const int n_act = L.n;
+    const int* idx = L.idx;
     const StateVec x_prior = x_;
+    const S gyro_n2 = g_ok ? s.gyro_rad_s[i].squaredNorm() : S(0);
+    const S accel_n2 = a_ok ? s.accel_m_s2[i].squaredNorm() : S(0);
     for (int r = 0; r < 6; ++r) {
-      if ((r < 3 && !g_ok) || (r >= 3 && !a_ok)) continue;
-      const S z = r < 3 ? s.gyro_rad_s[i](r) : s.accel_m_s2[i](r - 3);
-      S pred = out[r].v;
+      if ((r < 3 && !g_ok) || (r >= 3 && !use_accel)) continue;
+      const S z = r < 3 ? s.gyro_rad_s[i](r) : s.accel_m_s2[i](r - 3) - accel_offset_[i](r - 3);
+      S pred = L.v[r];
       // the row h over (active coordinates, and the bias for gyro rows); the residual is taken at
       // the prior and corrected by what the earlier rows moved (sequential processing)
       S hx = S(0);
-      for (int a = 0; a < n_act; ++a) hx += out[r].d[a] * (x_(idx[a]) - x_prior(idx[a]));
+      for (int a = 0; a < n_act; ++a) hx += L.d[r][a] * (x_(idx[a]) - x_prior(idx[a]));
       int nz = n_act;
       int hidx[kK + 1];
       S hval[kK + 1];
       for (int a = 0; a < n_act; ++a) {
         hidx[a] = idx[a];
-        hval[a] = out[r].d[a];
+        hval[a] = L.d[r][a];
       }
       if (r < 3) {
         const int bi = biasIndex(i) + r;
@@ -404,17 +560,27 @@ class ChainEkf {
         hidx[nz] = bi;
         hval[nz++] = S(1);
       }
-      const S var = r < 3 ? sq(params_.gyro_noise_rad_s) : sq(params_.accel_noise_m_s2);
+      const S var = r < 3 ? sq(params_.gyro_noise_rad_s) + sq(params_.gyro_rel_error) * gyro_n2
+                          : sq(params_.accel_noise_m_s2) + (S(1) - w) * sq(params_.accel_model_sigma_m_s2) +
+                                sq(params_.accel_rel_error) * accel_n2;
       scalarUpdate(hidx, hval, nz, z - pred - hx, var, params_.gate_sigma);
     }
+    mirrorP();
     resetBalls();
   }
 
   // x += K y, P -= K h^T P for one scalar row h (sparse: nz entries), with an innovation gate.
+  // Only P's upper triangle is kept up to date here (column by column, contiguous in memory);
+  // mirrorP() restores the lower one after a batch of rows. This is most of the step's cost.
   bool scalarUpdate(const int* hidx, const S* hval, int nz, S y, S var, S gate) {
     Vec<S, kMaxDim> ph;
     ph.head(dim_).setZero();
-    for (int a = 0; a < nz; ++a) ph.head(dim_) += hval[a] * P_.col(hidx[a]).head(dim_);
+    for (int a = 0; a < nz; ++a) {
+      const int c = hidx[a];
+      const S h = hval[a];
+      for (int r = 0; r <= c; ++r) ph(r) += h * P_(r, c);
+      for (int r = c + 1; r < dim_; ++r) ph(r) += h * P_(c, r);
+    }
     S s = var;
     for (int a = 0; a < nz; ++a) s += hval[a] * ph(hidx[a]);
     if (!(s > S(0)) || !std::isfinite(y)) return false;
@@ -423,16 +589,18 @@ class ChainEkf {
       return false;
     }
     const S inv = S(1) / s;
-    for (int r = 0; r < dim_; ++r) {
-      const S kr = ph(r) * inv;
-      x_(r) += kr * y;
-      for (int c = r; c < dim_; ++c) {
-        P_(r, c) -= kr * ph(c);
-        P_(c, r) = P_(r, c);
-      }
+    for (int c = 0; c < dim_; ++c) {
+      const S kc = ph(c) * inv;
+      x_(c) += kc * y;
+      if (ph(c) == S(0)) continue;  // whole column untouched (states this row does not see)
+      for (int r = 0; r <= c; ++r) P_(r, c) -= ph(r) * kc;
     }
     ++counters_.rows_used;
     return true;
+  }
+  void mirrorP() {
+    for (int c = 0; c < dim_; ++c)
+      for (int r = c + 1; r < dim_; ++r) P_(r, c) = P_(c, r);
   }
 
   // Folds each ball joint's error into its quaternion; P's rows and columns of that error are
@@ -466,10 +634,10 @@ class ChainEkf {
   void zeroRateUpdates(const ReferenceMotion<S>& ref) {
     S w_link[kMaxJoints + 1];
     for (int l = 0; l <= spec_.n_joints; ++l) w_link[l] = S(0);
-    w_link[0] = smoothstep01(S(1) - ref.omega_rad_s.norm() / params_.qs_rate_tol_rad_s) *
+    w_link[0] = smoothstep01(S(1) - ref.omega_rad_s.norm() / params_.qs_zero_rate_tol_rad_s) *
                 smoothstep01(S(1) - ref.accel_m_s2.norm() / params_.qs_force_tol_m_s2);
     for (int i = 0; i < spec_.n_imus; ++i)
-      w_link[spec_.imus[i].link] = std::max(w_link[spec_.imus[i].link], qs_weight_[i]);
+      w_link[spec_.imus[i].link] = std::max(w_link[spec_.imus[i].link], zaru_weight_[i]);
     for (int j = 0; j < spec_.n_joints; ++j) {
       const S w = std::min(w_link[j + 1], w_link[spec_.joints[j].parent]);
       if (w < S(1e-3)) continue;
@@ -481,6 +649,7 @@ class ChainEkf {
         if (params_.order == 2) scalarUpdate(&ia, &one, 1, -x_(ia), sq(params_.qs_zero_acc_sigma_rad_s2) / w, S(0));
       }
     }
+    mirrorP();
     resetBalls();
   }
 
@@ -512,11 +681,19 @@ class ChainEkf {
   int offset_[kMaxJoints] = {};
   int path_[kMaxImus][kMaxJoints] = {};
   int path_len_[kMaxImus] = {};
+  int path_coords_[kMaxImus] = {};
   StateVec x_ = StateVec::Zero();
   Cov P_ = Cov::Zero();
   Eigen::Quaternion<S> ball_hat_[kMaxJoints];
   Mat3<S> ball_step_[kMaxJoints];
   S qs_weight_[kMaxImus] = {};
+  S zaru_weight_[kMaxImus] = {};
+  int qs_count_[kMaxImus] = {};
+  static constexpr int kRestBlock = 200;  // 0.2-0.4 s at 1 kHz held back before the first motion
+  Vec3<S> rest_gyro_[kMaxImus], rest_accel_[kMaxImus], accel_offset_[kMaxImus];
+  Vec3<S> block_gyro_[kMaxImus], block_accel_[kMaxImus], pend_gyro_[kMaxImus], pend_accel_[kMaxImus];
+  int block_n_ = 0;
+  bool have_pending_ = false;
   Counters3d counters_{};
 };
 

@@ -66,6 +66,41 @@ inline M3<T> mul(const M3<T>& a, const M3<T>& b) {
   return r;
 }
 
+// Products with constant (plain-scalar) factors: a Dual times a plain number costs K operations,
+// a Dual times a lifted constant 3K, so the rig's fixed geometry stays plain.
+template <typename T, typename S>
+inline V3<T> mul(const M3<T>& r, const Vec3<S>& v) {
+  return {r.m[0][0] * v.x() + r.m[0][1] * v.y() + r.m[0][2] * v.z(), r.m[1][0] * v.x() + r.m[1][1] * v.y() + r.m[1][2] * v.z(),
+          r.m[2][0] * v.x() + r.m[2][1] * v.y() + r.m[2][2] * v.z()};
+}
+template <typename T, typename S>
+inline M3<T> mul(const M3<T>& a, const Mat3<S>& b) {
+  M3<T> r;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) r.m[i][j] = a.m[i][0] * b(0, j) + a.m[i][1] * b(1, j) + a.m[i][2] * b(2, j);
+  return r;
+}
+template <typename T, typename S>
+inline M3<T> mul(const Mat3<S>& a, const M3<T>& b) {
+  M3<T> r;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) r.m[i][j] = a(i, 0) * b.m[0][j] + a(i, 1) * b.m[1][j] + a(i, 2) * b.m[2][j];
+  return r;
+}
+template <typename T, typename S>
+inline V3<T> mulT(const Mat3<S>& r, const V3<T>& v) {  // r^T v
+  return {r(0, 0) * v.x + r(1, 0) * v.y + r(2, 0) * v.z, r(0, 1) * v.x + r(1, 1) * v.y + r(2, 1) * v.z,
+          r(0, 2) * v.x + r(1, 2) * v.y + r(2, 2) * v.z};
+}
+template <typename T, typename S>
+inline V3<T> scale(const T& s, const Vec3<S>& a) {
+  return {s * a.x(), s * a.y(), s * a.z()};
+}
+template <typename T, typename S>
+inline V3<T> cross(const Vec3<S>& a, const V3<T>& b) {
+  return {a.y() * b.z - a.z() * b.y, a.z() * b.x - a.x() * b.z, a.x() * b.y - a.y() * b.x};
+}
+
 // Constant (plain-scalar) Eigen values lifted into T.
 template <typename T, typename S>
 inline V3<T> lift(const Vec3<S>& v) {
@@ -114,7 +149,7 @@ inline M3<T> ballRotation(const Mat3<S>& phi_hat, const V3<T>& delta) {
   e.m[2][0] = -delta.y;
   e.m[2][1] = delta.x;
   e.m[2][2] = T(S(1));
-  return mul(lift<T>(phi_hat), e);
+  return mul(phi_hat, e);
 }
 
 // One joint's coordinates as T: position q (hinge/two-axis angles, ball error delta), rate qd
@@ -141,14 +176,14 @@ inline LinkMotion<T> referenceMotion(const ReferenceMotion<S>& ref) {
 template <typename T, typename S>
 inline LinkMotion<T> childMotion(const LinkMotion<T>& p, const JointSpec<S>& js, const Mat3<S>& ball_hat,
                                  const JointCoords<T>& c) {
-  const V3<T> r = mul(p.R, lift<T>(js.pos_parent_m));
+  const V3<T> r = mul(p.R, js.pos_parent_m);
   LinkMotion<T> o;
   o.pos = p.pos + r;
   o.accel_origin = p.accel_origin + cross(p.alpha, r) + cross(p.omega, cross(p.omega, r));
-  const M3<T> RJ = mul(p.R, lift<T>(js.R_parent_joint));
+  const M3<T> RJ = mul(p.R, js.R_parent_joint);
   M3<T> phi;
   V3<T> u, ud;
-  const V3<T> a1 = lift<T>(js.axis1);
+  const Vec3<S>& a1 = js.axis1;
   switch (js.type) {
     case JointType::kHinge:
       phi = axisAngle(js.axis1, c.q.x);
@@ -158,7 +193,7 @@ inline LinkMotion<T> childMotion(const LinkMotion<T>& p, const JointSpec<S>& js,
     case JointType::kTwoAxis: {
       const M3<T> e1 = axisAngle(js.axis1, c.q.x);
       phi = mul(e1, axisAngle(js.axis2, c.q.y));
-      const V3<T> e1a2 = mul(e1, lift<T>(js.axis2));
+      const V3<T> e1a2 = mul(e1, js.axis2);
       u = scale(c.qd.x, a1) + scale(c.qd.y, e1a2);
       ud = scale(c.qdd.x, a1) + scale(c.qdd.y, e1a2) + scale(c.qd.x * c.qd.y, cross(a1, e1a2));
       break;
@@ -183,19 +218,18 @@ inline LinkMotion<T> childMotion(const LinkMotion<T>& p, const JointSpec<S>& js,
 template <typename T, typename S>
 inline void imuReading(const LinkMotion<T>& m, const ImuSpec<S>& imu, V3<T>& gyro, V3<T>& accel,
                        S dyn_scale = S(1)) {
-  const V3<T> r = mul(m.R, lift<T>(imu.pos_link_m));
+  const V3<T> r = mul(m.R, imu.pos_link_m);
   V3<T> a = m.accel_origin + cross(m.alpha, r) + cross(m.omega, cross(m.omega, r));
   if (dyn_scale != S(1)) a = scale(dyn_scale, a);
   const V3<T> g{T(S(0)), T(S(0)), T(S(-kGravity))};
-  const M3<T> Rs = lift<T>(imu.R_link_sensor);
-  gyro = mulT(Rs, mulT(m.R, m.omega));
-  accel = mulT(Rs, mulT(m.R, a - g));
+  gyro = mulT(imu.R_link_sensor, mulT(m.R, m.omega));
+  accel = mulT(imu.R_link_sensor, mulT(m.R, a - g));
 }
 
 // World position of a point given in link axes (markers, joint centres).
 template <typename T, typename S>
 inline V3<T> pointPosition(const M3<T>& R, const V3<T>& origin, const Vec3<S>& p_link) {
-  return origin + mul(R, lift<T>(p_link));
+  return origin + mul(R, p_link);
 }
 
 }  // namespace linkfuse::est::c3d
