@@ -64,8 +64,82 @@ def _bench(args: argparse.Namespace) -> int:
     if args.what == "accuracy":
         from .bench.accuracy import main as bench_main
         return bench_main(out=args.out, seeds=args.seeds)
+    if args.what == "chain3d":
+        from .bench.chain3d_bench import main as bench_main
+        return bench_main(out="docs/chain3d" if args.out == "docs/accuracy" else args.out, seeds=args.seeds)
     print(f"unknown benchmark {args.what}", file=sys.stderr)
     return 2
+
+
+def _chain_check(args) -> int:
+    from .chain3d.rigfile import RigFileError, load
+
+    try:
+        c = load(args.rig)
+    except RigFileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{c.name}: {c.description}")
+    print(f"reference {c.reference!r}; {len(c.segments)} segments, {c.dof} DoF, {len(c.imus)} IMUs, "
+          f"longest IMU path {c.max_path_dof()} coordinates; filter state {3 * c.dof + 3 * len(c.imus)}")
+    names = c.link_names
+    for s in c.segments:
+        print(f"  {s.name:<12} on {names[s.parent]:<12} {s.joint:<9} {s.dof} DoF, {len(s.imus)} IMU(s), "
+              f"{len(s.markers)} marker(s)")
+    return 0
+
+
+def _chain_header(args) -> int:
+    from .chain3d.rigfile import RigFileError, load
+
+    try:
+        c = load(args.rig)
+    except RigFileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    symbol = args.symbol or "".join(p.capitalize() for p in c.name.replace("-", "_").split("_"))
+    text = c.to_header(symbol)
+    if args.out == "-":
+        sys.stdout.write(text)
+    else:
+        Path(args.out).write_text(text)
+    return 0
+
+
+def _chain_simulate(args) -> int:
+    import numpy as np
+
+    from .chain3d import fusion3d, rigfile, sim
+
+    try:
+        c = rigfile.load(args.rig)
+    except rigfile.RigFileError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    kinds = [s.joint for s in c.segments]
+    motion = sim.arm_swing(c) if kinds == ["ball", "two_axis"] else sim.dummy_sled(c) if len(kinds) == 5 else None
+    if motion is None:
+        print("error: simulate has scenarios for the arm (ball + two-axis) and the dummy (5 joints) rigs",
+              file=sys.stderr)
+        return 2
+    print(f"simulating {motion.name} on {c.name} ({motion.duration_s:g} s), seed {args.seed}", file=sys.stderr)
+    truth = sim.truth_of(c, motion)
+    rec = sim.simulate(truth, seed=args.seed)
+    cf = sim.chain_with_q0(c, rec.truth)
+    est = fusion3d.run_filter(rec, cf)
+    vqf = fusion3d.run_vqf(rec, cf)
+    for name, e in (("chain3d", est), ("VQF per segment", vqf)):
+        je = fusion3d.joint_error_deg(e, rec)
+        me = fusion3d.marker_error_cm(e, rec, cf)
+        print(f"{name:<16} joint RMSE (deg): " + ", ".join(f"{s.name} {v:.2f}" for s, v in zip(c.segments, je))
+              + f"; markers worst {me['max']:.1f} cm")
+    if args.c3d:
+        from .chain3d.export import write_c3d
+
+        tr = rec.truth
+        p = write_c3d(args.c3d, cf, tr.t_s, tr.R_links[:, 0], tr.p_links[:, 0], est.phis)
+        print(f"wrote {p}")
+    return 0
 
 
 def _configure(args) -> int:
@@ -141,11 +215,27 @@ def main(argv: list[str] | None = None) -> int:
     b.set_defaults(func=_bus_budget)
 
     be = sub.add_parser("bench", help="benchmarks that print what they measure")
-    be.add_argument("what", choices=["protocol", "accuracy", "capture", "refuse"])
+    be.add_argument("what", choices=["protocol", "accuracy", "capture", "refuse", "chain3d"])
     be.add_argument("--frames", type=int, default=1_000_000, help="protocol: frames in the recording")
-    be.add_argument("--out", default="docs/accuracy", help="accuracy: output folder (table, figures)")
+    be.add_argument("--out", default="docs/accuracy", help="accuracy / chain3d: output folder (chain3d: docs/chain3d)")
     be.add_argument("--seeds", type=int, default=3, help="accuracy: seeds per speed and field")
     be.set_defaults(func=_bench)
+
+    ch = sub.add_parser("chain", help="3D kinematic chains: rig files, firmware headers, a simulated run with C3D export")
+    ch_sub = ch.add_subparsers(dest="chain_cmd", required=True)
+    cc = ch_sub.add_parser("check", help="read and check a rig file; print what it describes")
+    cc.add_argument("rig")
+    cc.set_defaults(func=_chain_check)
+    chh = ch_sub.add_parser("header", help="the C++ header that compiles the chain into the firmware")
+    chh.add_argument("rig")
+    chh.add_argument("--symbol", default=None, help="struct name (default: from the rig's name)")
+    chh.add_argument("-o", "--out", default="-", help="output file (default: stdout)")
+    chh.set_defaults(func=_chain_header)
+    cd = ch_sub.add_parser("simulate", help="simulate a run of an example rig, fuse it, report errors, export C3D")
+    cd.add_argument("rig", help="rigs/arm5.toml or rigs/dummy12.toml (their scenarios)")
+    cd.add_argument("--seed", type=int, default=1)
+    cd.add_argument("--c3d", default=None, help="write the estimated markers and joint angles to this C3D file")
+    cd.set_defaults(func=_chain_simulate)
 
     c = sub.add_parser("capture", help="record the CAN stream into a session folder (= host/capture.py)")
     from .capture.cli import add_capture_args, run_capture

@@ -507,8 +507,11 @@ nb::dict defaultParams() {
 
 }  // namespace
 
+void bindChain3d(nb::module_& m);  // chain3d_binding.cpp
+
 NB_MODULE(_core, m) {
   m.doc() = "linkfuse estimator core (the firmware's C++ filter), for offline fusion and tests";
+  bindChain3d(m);
   bindFilter<1, double>(m, "PlanarEkf1");
   bindFilter<2, double>(m, "PlanarEkf2");
   bindFilter<3, double>(m, "PlanarEkf3");

@@ -1,0 +1,135 @@
+"""3D chain benchmark (issue #9): the C++ chain filter against VQF per segment on simulated 3D
+runs (rigs/arm5.toml arm swing, rigs/dummy12.toml sled pulse), both tuned on their own grids on a
+tuning seed, evaluated on other seeds. Prints and writes joint-rotation RMSE per joint, segment
+orientation RMSE, marker position error, and the wall-time cost.
+
+    linkfuse bench chain3d --out docs/chain3d --seeds 3
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..chain3d import fusion3d, rigfile, sim
+from ..paths import REPO_ROOT
+
+TUNING_SEED = 100
+CHAIN_GRID = [dict(jerk_psd=q, accel_model_sigma_m_s2=a) for q in (1e3, 1e4, 1e5, 1e6, 1e7) for a in (0.5, 2.0, 5.0)]
+VQF_GRID = [dict(tauAcc=t, restBiasEstEnabled=r, motionBiasEstEnabled=m) for t in (0.5, 1.0, 3.0, 10.0)
+            for r in (True, False) for m in (True, False)]
+ABLATION = {"chain3d": {}, "chain3d, no quasi-static mode": {"quasi_static": False},
+            "chain3d, no rest phase": {"rest_zeroing": False},
+            "chain3d, constant-rate model": {"order": 1}}
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def scenarios():
+    root = REPO_ROOT
+    arm = rigfile.load(root / "rigs" / "arm5.toml")
+    dummy = rigfile.load(root / "rigs" / "dummy12.toml")
+    return [("arm5 swing (21 s)", arm, sim.arm_swing(arm)), ("dummy12 sled pulse (3 s)", dummy, sim.dummy_sled(dummy))]
+
+
+def _run(method: str, rec, chain, tuning: dict):
+    if method == "vqf":
+        return fusion3d.run_vqf(rec, chain, tuning)
+    return fusion3d.run_filter(rec, chain, fusion3d.default_params(**tuning), method)
+
+
+def _score(est, rec) -> float:
+    return float(np.mean(fusion3d.joint_error_deg(est, rec)))
+
+
+def _tune(method, rec, chain, grid):
+    best, best_e = None, np.inf
+    for g in grid:
+        e = _score(_run(method, rec, chain, g), rec)
+        if np.isfinite(e) and e < best_e:
+            best, best_e = g, e
+    return best, best_e
+
+
+def run(out_dir: Path, seeds: int = 3) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    rows, tuned_all = [], {}
+    for title, chain, motion in scenarios():
+        _progress(f"{title}: simulating the truth")
+        truth = sim.truth_of(chain, motion)
+        chain_f = sim.chain_with_q0(chain, truth.sampled())
+        tune_rec = sim.simulate(truth, seed=TUNING_SEED)
+        tuned = {}
+        for m, grid in (("chain3d", CHAIN_GRID), ("vqf", VQF_GRID)):
+            tuned[m], e = _tune(m, tune_rec, chain_f, grid)
+            _progress(f"  tuned {m:<8} {json.dumps(tuned[m])} (tuning mean joint error {e:.2f} deg)")
+        tuned_all[title] = tuned
+        for seed in range(1, seeds + 1):
+            rec = sim.simulate(truth, seed=seed)
+            methods = [(name, "chain3d", {**tuned["chain3d"], **extra}) for name, extra in ABLATION.items()]
+            methods.append(("VQF per segment", "vqf", tuned["vqf"]))
+            for name, kind, tuning in methods:
+                est = _run(kind, rec, chain_f, tuning)
+                je = fusion3d.joint_error_deg(est, rec)
+                se = fusion3d.segment_error_deg(est, rec, chain_f)
+                me = fusion3d.marker_error_cm(est, rec, chain_f)
+                rows.append(dict(scenario=title, method=name, seed=seed,
+                                 joints={s.name: float(v) for s, v in zip(chain.segments, je)},
+                                 segments={s.name: float(v) for s, v in zip(chain.segments, se)},
+                                 markers_rms_cm=float(np.sqrt(np.mean([v ** 2 for k, v in me.items() if k != "max"]))),
+                                 markers_max_cm=me["max"], seconds=est.seconds, samples=len(rec.t_s)))
+    summary = _summarise(rows)
+    text = _text(summary, tuned_all, seeds, time.perf_counter() - t_start)
+    (out_dir / "summary.txt").write_text(text)
+    (out_dir / "runs.json").write_text(json.dumps(rows, indent=1))
+    print(text)
+    return summary
+
+
+def _summarise(rows):
+    out = {}
+    for r in rows:
+        key = (r["scenario"], r["method"])
+        out.setdefault(key, []).append(r)
+    summ = {}
+    for key, rs in out.items():
+        joints = {k: float(np.mean([r["joints"][k] for r in rs])) for k in rs[0]["joints"]}
+        segs = {k: float(np.mean([r["segments"][k] for r in rs])) for k in rs[0]["segments"]}
+        summ[key] = dict(joints=joints, segments=segs,
+                         markers_rms_cm=float(np.mean([r["markers_rms_cm"] for r in rs])),
+                         markers_max_cm=float(np.max([r["markers_max_cm"] for r in rs])),
+                         us_per_sample=float(np.median([1e6 * r["seconds"] / r["samples"] for r in rs])))
+    return summ
+
+
+def _text(summ, tuned, seeds, wall_s) -> str:
+    lines = [f"3D chain benchmark: joint-rotation RMSE (deg, angle of the error rotation, after the rest), "
+             f"mean of {seeds} seeds; markers: RMS over all segment markers and the worst instant (cm); "
+             f"cost: median wall time per sample of the whole chain (us). Wall time {wall_s:.0f} s.", ""]
+    for scen in dict.fromkeys(k[0] for k in summ):
+        lines.append(f"{scen}   tuned: " + "; ".join(f"{m} {json.dumps(t)}" for m, t in tuned[scen].items()))
+        keys = [k for k in summ if k[0] == scen]
+        joints = list(summ[keys[0]]["joints"])
+        lines.append(f"  {'method':<34}" + "".join(f"{j:>11}" for j in joints) + f"{'markers':>10}{'worst':>8}{'us':>8}")
+        for k in keys:
+            s = summ[k]
+            lines.append(f"  {k[1]:<34}" + "".join(f"{s['joints'][j]:>11.2f}" for j in joints)
+                         + f"{s['markers_rms_cm']:>10.2f}{s['markers_max_cm']:>8.1f}{s['us_per_sample']:>8.1f}")
+        lines.append(f"  segment orientation in world axes (deg):")
+        for k in keys:
+            s = summ[k]
+            lines.append(f"  {k[1]:<34}" + "".join(f"{s['segments'][j]:>11.2f}" for j in joints))
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(out: str = "docs/chain3d", seeds: int = 3) -> int:
+    run(Path(out), seeds=seeds)
+    return 0

@@ -1,0 +1,190 @@
+"""Fusion of a 3D chain recording: the C++ chain filter (linkfuse._core.Chain3d), VQF per segment
+as the baseline, and the error measures (joint rotation, segment orientation, marker position).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import _core
+from .rigfile import Chain
+from .sim import ChainRecording, _log
+
+
+@dataclass
+class ChainEstimate:
+    method: str
+    t_s: np.ndarray
+    phis: np.ndarray          # (T, J, 3, 3) estimated joint rotations
+    seconds: float = 0.0
+    x: np.ndarray | None = None
+    p_diag: np.ndarray | None = None
+    qs_weight: np.ndarray | None = None
+    counters: dict = field(default_factory=dict)
+    tuning: dict = field(default_factory=dict)
+
+
+def default_params(**overrides) -> dict:
+    p = _core.chain3d_default_params()
+    unknown = set(overrides) - set(p)
+    if unknown:
+        raise ValueError(f"unknown chain3d parameter(s): {sorted(unknown)}")
+    p.update(overrides)
+    return p
+
+
+def run_filter(rec: ChainRecording, chain: Chain, params: dict | None = None, method: str = "chain3d") -> ChainEstimate:
+    """The firmware's 3D filter on a recording; the reference link's motion from the truth (the
+    optical system), the initial pose from `chain` (q0)."""
+    tr = rec.truth
+    f = _core.Chain3d(chain.to_core(), params or default_params())
+    fresh = np.where(rec.saturated, 0, rec.fresh).astype(np.uint8)
+    dt = np.diff(tr.t_s, prepend=tr.t_s[0] - (tr.t_s[1] - tr.t_s[0]))
+    c = np.ascontiguousarray
+    t0 = time.perf_counter()
+    out = f.run_batch(c(rec.gyro), c(rec.accel), c(fresh), c(dt), c(tr.R_links[:, 0]), c(tr.p_links[:, 0]),
+                      c(tr.ref_omega), c(tr.ref_alpha), c(tr.ref_accel))
+    sec = time.perf_counter() - t0
+    return ChainEstimate(method, tr.t_s, out["joint_R"], sec, out["x"], out["P_diag"], out["qs_weight"], f.counters(),
+                         dict(params or {}))
+
+
+def run_vqf(rec: ChainRecording, chain: Chain, tuning: dict | None = None) -> ChainEstimate:
+    """VQF (6D: no magnetometer in these scenarios) per IMU, each segment's orientation aligned to
+    the true pose over the rest phase (the same knowledge the chain filter gets: the initial pose),
+    joint rotations from neighbouring segments, the reference from the optical system."""
+    from vqf import VQF
+
+    tr = rec.truth
+    tuning = dict(tuning or {})
+    dt = float(tr.t_s[1] - tr.t_s[0])
+    rest = tr.t_s < tr.rest_s
+    L = len(chain.segments) + 1
+    R_link = np.repeat(np.eye(3)[None, None], len(tr.t_s), axis=0).repeat(L, axis=1)
+    R_link[:, 0] = tr.R_links[:, 0]
+    seconds = 0.0
+    have = set()
+    for i, (link, imu) in enumerate(chain.imus):
+        if link in have:
+            continue  # one IMU per segment is enough for VQF
+        have.add(link)
+        v = VQF(dt, **tuning)
+        t0 = time.perf_counter()
+        out = v.updateBatch(np.ascontiguousarray(rec.gyro[:, i]), np.ascontiguousarray(rec.accel[:, i]))
+        seconds += time.perf_counter() - t0
+        q = out["quat6D"]
+        w, x, y, z = q.T
+        Rv = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                       np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                       np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], axis=1)
+        R_sensor_world = Rv @ imu.R_link_sensor.T                     # VQF frame <- link axes
+        # alignment A (world <- VQF frame) from the rest phase's mean: A = R_true R_est^T
+        k = np.flatnonzero(rest)[-1]
+        A = tr.R_links[k, link] @ R_sensor_world[k].T
+        R_link[:, link] = A[None] @ R_sensor_world
+    phis = np.empty_like(tr.phis)
+    for j, s in enumerate(chain.segments):
+        phis[:, j] = np.swapaxes(R_link[:, s.parent] @ s.R_parent_joint, -1, -2) @ R_link[:, j + 1]
+    return ChainEstimate("vqf", tr.t_s, phis, seconds, tuning=tuning)
+
+
+def joint_error_deg(est: ChainEstimate, rec: ChainRecording, t_from: float | None = None) -> np.ndarray:
+    """RMS over time of the rotation angle between estimated and true joint rotations, per joint."""
+    tr = rec.truth
+    sel = tr.t_s >= (tr.rest_s if t_from is None else t_from)
+    d = np.swapaxes(est.phis[sel], -1, -2) @ tr.phis[sel]
+    ang = np.linalg.norm(_log(d), axis=-1)
+    return np.degrees(np.sqrt(np.mean(ang ** 2, axis=0)))
+
+
+def coordinate_error_deg(est: ChainEstimate, rec: ChainRecording, chain: Chain) -> dict[str, float]:
+    """RMSE of each hinge/two-axis angle (name[k]) and each ball joint's rotation angle."""
+    tr = rec.truth
+    sel = tr.t_s >= tr.rest_s
+    out = {}
+    jerr = joint_error_deg(est, rec)
+    for j, s in enumerate(chain.segments):
+        if s.joint == "ball":
+            out[f"{s.name}"] = float(jerr[j])
+            continue
+        for k in range(s.dof):
+            # the estimated angle from the estimated rotation (hinge: about axis1; two-axis: the
+            # decomposition Exp(a1 q1) Exp(a2 q2)); the truth from its coordinates
+            q_est = _angles_of(s, est.phis[sel, j])
+            out[f"{s.name}[{k}]"] = float(np.degrees(np.sqrt(np.mean((q_est[:, k] - tr.coords[j][sel, k]) ** 2))))
+    return out
+
+
+def _angles_of(seg, R: np.ndarray) -> np.ndarray:
+    """Hinge / two-axis angles of rotations R (T, 3, 3) by projecting on the axes."""
+    a1 = seg.axis1
+    if seg.joint == "hinge":
+        v = _log(R)
+        return (v @ a1)[:, None]
+    # two-axis: R = Exp(q1 a1) Exp(q2 a2): a2' = R a2 = Exp(q1 a1) a2 gives q1; then the rest
+    a2 = seg.axis2
+    b = np.einsum("tij,j->ti", R, a2)  # = Exp(q1 a1) a2
+    p = a2 - a1 * (a1 @ a2)
+    q1 = np.arctan2(np.einsum("ti,i->t", b, np.cross(a1, p)), b @ p)
+    from .rigfile import axis_angle
+
+    q2 = np.empty(len(R))
+    for k in range(len(R)):
+        r2 = axis_angle(a1, q1[k]).T @ R[k]
+        q2[k] = _log(r2[None])[0] @ a2
+    return np.stack([q1, q2], axis=1)
+
+
+def segment_error_deg(est: ChainEstimate, rec: ChainRecording, chain: Chain) -> np.ndarray:
+    """RMS orientation error of each segment in world axes (the reference from the optical
+    system), per segment."""
+    tr = rec.truth
+    sel = tr.t_s >= tr.rest_s
+    R_est, _ = _forward_all(chain, tr.R_links[sel, 0], tr.p_links[sel, 0], est.phis[sel])
+    d = np.swapaxes(R_est[:, 1:], -1, -2) @ tr.R_links[sel, 1:]
+    return np.degrees(np.sqrt(np.mean(np.linalg.norm(_log(d), axis=-1) ** 2, axis=0)))
+
+
+def _forward_all(chain: Chain, R_ref, p_ref, phis):
+    T = len(R_ref)
+    L = len(chain.segments) + 1
+    R = np.zeros((T, L, 3, 3))
+    p = np.zeros((T, L, 3))
+    R[:, 0], p[:, 0] = R_ref, p_ref
+    for j, s in enumerate(chain.segments):
+        p[:, j + 1] = p[:, s.parent] + np.einsum("tij,j->ti", R[:, s.parent], s.pos_parent_m)
+        R[:, j + 1] = R[:, s.parent] @ s.R_parent_joint @ phis[:, j]
+    return R, p
+
+
+def marker_positions(chain: Chain, R_ref, p_ref, phis) -> dict[str, np.ndarray]:
+    """World positions (T, 3) of every segment marker for joint rotations phis (T, J, 3, 3)."""
+    R, p = _forward_all(chain, R_ref, p_ref, phis)
+    out = {}
+    for name, v in chain.reference_markers.items():
+        out[name] = p[:, 0] + np.einsum("tij,j->ti", R[:, 0], v)
+    for j, s in enumerate(chain.segments):
+        for name, v in s.markers.items():
+            out[name] = p[:, j + 1] + np.einsum("tij,j->ti", R[:, j + 1], v)
+    return out
+
+
+def marker_error_cm(est: ChainEstimate, rec: ChainRecording, chain: Chain) -> dict[str, float]:
+    """RMS position error of each segment marker (cm) and their worst instant over all."""
+    tr = rec.truth
+    sel = tr.t_s >= tr.rest_s
+    m_est = marker_positions(chain, tr.R_links[sel, 0], tr.p_links[sel, 0], est.phis[sel])
+    m_true = marker_positions(chain, tr.R_links[sel, 0], tr.p_links[sel, 0], tr.phis[sel])
+    out = {}
+    worst = 0.0
+    for name in m_est:
+        if name in chain.reference_markers:
+            continue
+        e = np.linalg.norm(m_est[name] - m_true[name], axis=1)
+        out[name] = float(100 * np.sqrt(np.mean(e ** 2)))
+        worst = max(worst, float(100 * e.max()))
+    out["max"] = worst
+    return out

@@ -1,0 +1,161 @@
+"""3D chains (issue #9): rig files, the generated firmware headers, the simulator's truth, the
+chain filter on simulated data (accuracy with perfect sensors, consistency with white noise),
+VQF baseline plumbing and the C3D export."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from linkfuse import _core
+from linkfuse.chain3d import fusion3d, rigfile, sim
+from linkfuse.paths import REPO_ROOT
+from linkfuse.sim.sensors import AccelSpec, GyroSpec
+
+RIGS = REPO_ROOT / "rigs"
+
+
+@pytest.mark.parametrize("name,dof,imus", [("sled2", 2, 2), ("arm5", 5, 2), ("dummy12", 12, 5)])
+def test_example_rigs_load_and_build_a_filter(name, dof, imus):
+    c = rigfile.load(RIGS / f"{name}.toml")
+    assert c.dof == dof and len(c.imus) == imus
+    f = _core.Chain3d(c.to_core(), _core.chain3d_default_params())
+    assert f.dof == dof and f.dim == 3 * dof + 3 * imus
+
+
+@pytest.mark.parametrize("name", ["sled2", "arm5", "dummy12"])
+def test_committed_firmware_headers_are_what_the_rig_files_give(name):
+    c = rigfile.load(RIGS / f"{name}.toml")
+    symbol = "".join(p.capitalize() for p in c.name.split("_"))
+    path = REPO_ROOT / "firmware/lib/linkfuse_estimator/src/linkfuse/chains" / f"{name}.hpp"
+    assert path.read_text() == c.to_header(symbol), f"regenerate: linkfuse chain header rigs/{name}.toml -o {path}"
+
+
+GOOD = """
+format = 1
+[reference]
+name = "base"
+[[segment]]
+name = "a"
+parent = "base"
+[segment.joint]
+type = "hinge"
+axis = [0, 0, 1]
+[[segment.imu]]
+position_m = [0.1, 0, 0]
+"""
+
+
+@pytest.mark.parametrize("change,message", [
+    (("format = 1", "format = 2"), "format = 1 expected"),
+    (('parent = "base"', 'parent = "nope"'), "parent 'nope' is not the reference"),
+    (('type = "hinge"', 'type = "slider"'), "one of ['ball', 'hinge', 'two_axis']"),
+    (("axis = [0, 0, 1]", "axis = [0, 0, 0]"), "zero axis"),
+    (("axis = [0, 0, 1]", "axes = [[0, 0, 1], [0, 0, 1]]"), "a hinge has one axis"),
+    (("position_m = [0.1, 0, 0]", "position_m = [0.1, 0]"), "expected 3"),
+    (("[[segment.imu]]", "colour = 3\n[[segment.imu]]"), "unknown key(s) ['colour']"),
+    (('type = "hinge"', 'type = "hinge"\nlimits_deg = [[10, -10]]'), "min must be below max"),
+    (('type = "hinge"', 'type = "hinge"\nq0_deg = [50]\nlimits_deg = [[-10, 10]]'), "outside its limits"),
+    (('type = "hinge"\naxis = [0, 0, 1]', 'type = "ball"\nq0_quat = [2, 0, 0, 0]\nrotation_quat = [0.5, 0, 0, 0]'),
+     "not a unit quaternion"),
+    (("[[segment.imu]]\nposition_m = [0.1, 0, 0]", ""), "no IMU"),
+])
+def test_rig_file_errors_name_the_field(change, message):
+    rigfile.parse(GOOD, "good.toml")  # the unchanged text is fine
+    with pytest.raises(rigfile.RigFileError) as e:
+        rigfile.parse(GOOD.replace(*change), "bad.toml")
+    assert message in str(e.value) and "bad.toml" in str(e.value)
+
+
+def test_rotation_conventions():
+    R = rigfile.rot_xyz_deg([90, 0, 0])
+    assert np.allclose(R @ [0, 1, 0], [0, 0, 1])  # Rx(90) turns y into z
+    q = [np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)]  # 45 deg about z
+    assert np.allclose(rigfile.quat_to_matrix(q), rigfile.axis_angle([0, 0, 1], np.pi / 4))
+
+
+def _perfect():
+    g = GyroSpec(offset_sigma_rad_s=0, scale_sigma=0, cross_axis_sigma=0, noise_density_rad_s_rtHz=1e-9,
+                 lsb_rad_s=1e-9, bandwidth_hz=3900)
+    a = AccelSpec(offset_sigma_m_s2=0, scale_sigma=0, cross_axis_sigma=0, noise_density_m_s2_rtHz=1e-9,
+                  lsb_m_s2=1e-9, bandwidth_hz=3900)
+    return g, a
+
+
+@pytest.fixture(scope="module")
+def arm_truth():
+    c = rigfile.load(RIGS / "arm5.toml")
+    return c, sim.truth_of(c, sim.arm_swing(c, duration_s=5.0))
+
+
+def test_simulated_truth_reads_gravity_at_rest_and_matches_rotations(arm_truth):
+    c, tr = arm_truth
+    rest = tr.t_s < tr.rest_s * 0.9
+    assert np.allclose(np.linalg.norm(tr.accel[rest], axis=-1), 9.80665, atol=1e-6)
+    assert np.abs(tr.gyro[rest]).max() < 1e-9
+    # the truth's link rotations are the pose product of the joint rotations
+    R, p = c.forward(tr.R_links[-1, 0], tr.p_links[-1, 0], list(tr.phis[-1]))
+    assert np.allclose(np.stack(R), tr.R_links[-1]) and np.allclose(np.stack(p), tr.p_links[-1])
+
+
+def test_chain_filter_tracks_perfect_sensors_exactly(arm_truth):
+    # GIVEN noise-free sensors  THEN the filter's only error is its own discretisation: < 0.1 deg
+    c, tr = arm_truth
+    g, a = _perfect()
+    rec = sim.simulate(tr, seed=1, gyro=g, accel=a, misalignment_deg=0)
+    cf = sim.chain_with_q0(c, rec.truth)
+    est = fusion3d.run_filter(rec, cf, fusion3d.default_params(gate_sigma=0, quasi_static=False))
+    assert fusion3d.joint_error_deg(est, rec).max() < 0.1
+    assert fusion3d.marker_error_cm(est, rec, cf)["max"] < 0.5
+
+
+def test_chain_filter_is_consistent_on_white_noise(arm_truth):
+    # GIVEN sensors with only the datasheet white noise (the filter's model is then right)  THEN
+    # the normalised squared error of every joint coordinate (angles; the ball's right error
+    # log(Phi_hat^T Phi)) averages to about 1: the covariance neither over- nor under-claims
+    c, tr = arm_truth
+    g = GyroSpec(offset_sigma_rad_s=0, scale_sigma=0, cross_axis_sigma=0, bandwidth_hz=3900)
+    a = AccelSpec(offset_sigma_m_s2=0, scale_sigma=0, cross_axis_sigma=0, bandwidth_hz=3900)
+    nees = []
+    for seed in (1, 2, 3):
+        rec = sim.simulate(tr, seed=seed, gyro=g, accel=a, misalignment_deg=0)
+        cf = sim.chain_with_q0(c, rec.truth)
+        bw = np.sqrt(3900 * np.pi / 2)  # the white noise over the (wide) noise bandwidth simulated here
+        p = fusion3d.default_params(gate_sigma=0, quasi_static=False, rest_zeroing=False, estimate_gyro_bias=False,
+                                    accel_model_sigma_m_s2=1e-6, gyro_rel_error=0, accel_rel_error=0,
+                                    gyro_noise_rad_s=g.noise_density_rad_s_rtHz * bw,
+                                    accel_noise_m_s2=a.noise_density_m_s2_rtHz * bw)
+        est = fusion3d.run_filter(rec, cf, p)
+        trs = rec.truth
+        sel = trs.t_s > 1.5
+        err_ball = sim._log(np.swapaxes(est.phis[sel, 0], -1, -2) @ trs.phis[sel, 0])   # (T, 3)
+        q_est = fusion3d._angles_of(cf.segments[1], est.phis[sel, 1])
+        err_elbow = q_est - trs.coords[1][sel]
+        err = np.concatenate([err_ball, err_elbow], axis=1)
+        nees.append(np.mean(err ** 2 / est.p_diag[sel][:, :5]))
+    m = float(np.mean(nees))
+    print(f"mean normalised error {m:.2f}")
+    assert 0.3 < m < 3.0, f"mean normalised error {m:.2f}"
+
+
+def test_vqf_baseline_and_c3d_export(tmp_path, arm_truth):
+    ezc3d = pytest.importorskip("ezc3d")
+    from linkfuse.chain3d.export import write_c3d
+
+    c, tr = arm_truth
+    rec = sim.simulate(tr, seed=2)
+    cf = sim.chain_with_q0(c, rec.truth)
+    v = fusion3d.run_vqf(rec, cf, dict(tauAcc=3.0))
+    assert np.isfinite(fusion3d.joint_error_deg(v, rec)).all()
+    est = fusion3d.run_filter(rec, cf)
+    trs = rec.truth
+    path = write_c3d(tmp_path / "arm.c3d", cf, trs.t_s, trs.R_links[:, 0], trs.p_links[:, 0], est.phis)
+    back = ezc3d.c3d(str(path))
+    labels = back["parameters"]["POINT"]["LABELS"]["value"]
+    assert "RWRA" in labels and "STRN" in labels
+    assert back["parameters"]["POINT"]["RATE"]["value"][0] == pytest.approx(250.0)
+    pts = back["data"]["points"]
+    k = labels.index("RWRA")
+    m = fusion3d.marker_positions(cf, trs.R_links[::4, 0], trs.p_links[::4, 0], est.phis[::4])["RWRA"]
+    assert np.allclose(pts[:3, k, :].T / 1000.0, m[: pts.shape[2]], atol=1e-4)
+    assert len(back["parameters"]["ANALOG"]["LABELS"]["value"]) == 5
