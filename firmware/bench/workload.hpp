@@ -30,3 +30,24 @@ Sample<N, S> spinSample(int k, S dt) {
 }
 
 }  // namespace linkfuse::est
+
+// 3D chains: every IMU reads a spinning, accelerating body (gyro and accelerometer fresh every
+// tick, nothing quasi-static), so every row of every IMU runs each step.
+#include <linkfuse/chains/arm5.hpp>
+#include <linkfuse/chains/dummy12.hpp>
+
+namespace linkfuse::est {
+
+template <typename Filter, typename S>
+typename Filter::Sample chainSample(int k, int n_imus) {
+  typename Filter::Sample s;
+  for (int i = 0; i < n_imus; ++i) {
+    const S ph = S(0.01) * S(k) + S(i);
+    s.gyro_rad_s[i] << S(3) * std::sin(ph), S(2) * std::cos(ph), S(4);
+    s.accel_m_s2[i] << S(12) * std::cos(ph), S(-5), S(9.80665) + S(3) * std::sin(ph);
+    s.fresh[i] = 3;
+  }
+  return s;
+}
+
+}  // namespace linkfuse::est

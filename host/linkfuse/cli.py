@@ -128,7 +128,7 @@ def _chain_simulate(args) -> int:
     cf = sim.chain_with_q0(c, rec.truth)
     est = fusion3d.run_filter(rec, cf)
     vqf = fusion3d.run_vqf(rec, cf)
-    for name, e in (("chain3d", est), ("VQF per segment", vqf)):
+    for name, e in (("chain3d", est), ("VQF (defaults)", vqf)):
         je = fusion3d.joint_error_deg(e, rec)
         me = fusion3d.marker_error_cm(e, rec, cf)
         print(f"{name:<16} joint RMSE (deg): " + ", ".join(f"{s.name} {v:.2f}" for s, v in zip(c.segments, je))

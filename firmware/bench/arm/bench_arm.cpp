@@ -73,6 +73,31 @@ double instructionsPerStep(double ipt, int blocks) {
   return per_step[blocks / 2];
 }
 
+template <typename Chain, typename S>
+double chainInstructionsPerStep(double ipt, int blocks) {
+  using F = typename Chain::template Filter<S>;
+  static F ekf;
+  c3d::Params3d<S> p;
+  ekf.setup(Chain::template spec<S>(), p);
+  const c3d::ReferenceMotion<S> ref;
+  const S dt = S(1e-3);
+  constexpr int kBlock = 10;
+  static double per_step[64];
+  int k = 0;
+  for (int w = 0; w < 20; ++w) ekf.step(chainSample<F, S>(k++, Chain::kImus), ref, dt);  // warm-up
+  blocks = std::min(blocks, 64);
+  for (int b = 0; b < blocks; ++b) {
+    static typename F::Sample samples[kBlock];
+    for (auto& s : samples) s = chainSample<F, S>(k++, Chain::kImus);
+    const std::uint32_t t0 = now();
+    for (const auto& s : samples) ekf.step(s, ref, dt);
+    const std::uint32_t t1 = now();
+    per_step[b] = double(elapsed(t0, t1)) * ipt / kBlock;
+  }
+  std::sort(per_step, per_step + blocks);
+  return per_step[blocks / 2];
+}
+
 }  // namespace
 
 int main() {
@@ -88,5 +113,8 @@ int main() {
 #if defined(LINKFUSE_BENCH_DOUBLE)
   std::printf("N6d %.0f\n", instructionsPerStep<6, double>(ipt, 9));
 #endif
+  // 3D chains (rigs/arm5.toml, rigs/dummy12.toml), float
+  std::printf("A5f %.0f\n", chainInstructionsPerStep<linkfuse::chains::Arm5, float>(ipt, 9));
+  std::printf("D12f %.0f\n", chainInstructionsPerStep<linkfuse::chains::Dummy12, float>(ipt, 5));
   return 0;
 }
