@@ -5,9 +5,11 @@
 //   out = f.run_batch(gyro, accel, fresh, dt, ref_R, ref_pos, ref_omega, ref_alpha, ref_accel)
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
+#include <nanobind/stl/optional.h>
 #include <nanobind/stl/string.h>
 
 #include <cstring>
+#include <optional>
 #include <stdexcept>
 #include <string>
 
@@ -83,6 +85,8 @@ HostEkf::Spec specFromDict(const nb::dict& d) {
     s.imus[i].link = nb::cast<int>(id["link"]);
     s.imus[i].pos_link_m = vec3(id["pos_link_m"]);
     s.imus[i].R_link_sensor = mat3(id["R_link_sensor"]);
+    if (id.contains("has_mag")) s.imus[i].has_mag = nb::cast<bool>(id["has_mag"]);
+    if (id.contains("R_link_mag_a")) s.imus[i].R_link_mag_a = mat3(id["R_link_mag_a"]);
   }
   return s;
 }
@@ -91,7 +95,7 @@ HostEkf::Spec specFromDict(const nb::dict& d) {
   X(jerk_psd) X(accel_psd) X(gyro_noise_rad_s) X(accel_noise_m_s2) X(gyro_range_rad_s) X(accel_range_m_s2)       \
   X(saturation_margin) X(sigma0_q_rad) X(sigma0_rate_rad_s) X(sigma0_acc_rad_s2) X(sigma0_gyro_bias_rad_s)       \
   X(gyro_bias_rw_rad_s_sqrt_s) X(gate_sigma) X(qs_force_tol_m_s2) X(qs_rate_tol_rad_s) X(qs_zero_rate_sigma_rad_s) \
-  X(qs_zero_acc_sigma_rad_s2) X(rest_rate_threshold_rad_s) X(gyro_rel_error) X(accel_rel_error) X(accel_model_sigma_m_s2) X(qs_zero_rate_tol_rad_s)
+  X(qs_zero_acc_sigma_rad_s2) X(rest_rate_threshold_rad_s) X(gyro_rel_error) X(accel_rel_error) X(accel_model_sigma_m_s2) X(qs_zero_rate_tol_rad_s) X(mag_noise_uT) X(mag_model_sigma_uT) X(mag_norm_tol) X(mag_dip_tol_rad)
 
 Params3d<double> paramsFromDict(const nb::dict& d) {
   Params3d<double> p;
@@ -111,6 +115,7 @@ Params3d<double> paramsFromDict(const nb::dict& d) {
     if (k == "rest_zeroing") p.rest_zeroing = nb::cast<bool>(item.second), known = true;
     if (k == "rest_min_samples") p.rest_min_samples = nb::cast<int>(item.second), known = true;
     if (k == "qs_hold_samples") p.qs_hold_samples = nb::cast<int>(item.second), known = true;
+    if (k == "use_mag") p.use_mag = nb::cast<bool>(item.second), known = true;
     if (!known) throw std::invalid_argument("unknown chain3d parameter: " + k);
   }
   return p;
@@ -127,6 +132,7 @@ nb::dict paramsToDict(const Params3d<double>& p) {
   d["rest_zeroing"] = p.rest_zeroing;
   d["rest_min_samples"] = p.rest_min_samples;
   d["qs_hold_samples"] = p.qs_hold_samples;
+  d["use_mag"] = p.use_mag;
   return d;
 }
 
@@ -139,7 +145,8 @@ struct PyChain {
 
   nb::dict runBatch(Arr<const double> gyro, Arr<const double> accel, Arr<const uint8_t> fresh, Arr<const double> dt,
                     Arr<const double> ref_R, Arr<const double> ref_pos, Arr<const double> ref_omega,
-                    Arr<const double> ref_alpha, Arr<const double> ref_accel) {
+                    Arr<const double> ref_alpha, Arr<const double> ref_accel, std::optional<Arr<const double>> mag_a,
+                    std::optional<Arr<const double>> mag_b) {
     const int M = ekf.spec().n_imus, J = ekf.spec().n_joints, n = ekf.dim();
     const size_t T = dt.shape(0);
     auto need = [&](const auto& a, size_t per, const char* name) {
@@ -155,6 +162,11 @@ struct PyChain {
     need(ref_omega, 3, "ref_omega");
     need(ref_alpha, 3, "ref_alpha");
     need(ref_accel, 3, "ref_accel");
+    if (mag_a.has_value() != mag_b.has_value()) throw std::invalid_argument("give both mag_a and mag_b, or neither");
+    if (mag_a) {
+      need(*mag_a, size_t(M) * 3, "mag_a");
+      need(*mag_b, size_t(M) * 3, "mag_b");
+    }
     double* x = new double[T * n];
     double* pd = new double[T * n];
     double* rot = new double[T * J * 9];
@@ -169,6 +181,12 @@ struct PyChain {
         s.gyro_rad_s[i] = Eigen::Map<const Eigen::Vector3d>(g + (t * M + i) * 3);
         s.accel_m_s2[i] = Eigen::Map<const Eigen::Vector3d>(a + (t * M + i) * 3);
         s.fresh[i] = fr[t * M + i];
+        if (mag_a) {
+          s.mag_a_uT[i] = Eigen::Map<const Eigen::Vector3d>(mag_a->data() + (t * M + i) * 3);
+          s.mag_b_uT[i] = Eigen::Map<const Eigen::Vector3d>(mag_b->data() + (t * M + i) * 3);
+        } else {
+          s.fresh[i] &= 3;
+        }
       }
       ref.R_world_ref = Eigen::Map<const Eigen::Matrix<double, 3, 3, Eigen::RowMajor>>(R + t * 9);
       ref.pos_m = Eigen::Map<const Eigen::Vector3d>(rp + t * 3);
@@ -207,6 +225,8 @@ struct PyChain {
     d["nonfinite"] = c.nonfinite;
     d["rest_samples"] = c.rest_samples;
     d["rest_done"] = c.rest_done;
+    d["mag_rows"] = c.mag_rows;
+    d["mag_disturbed"] = c.mag_disturbed;
     return d;
   }
   nb::list offsets() const {
@@ -229,5 +249,6 @@ void bindChain3d(nb::module_& m) {
       .def("reset", [](PyChain& c) { c.ekf.reset(); })
       .def("counters", &PyChain::counters)
       .def("run_batch", &PyChain::runBatch, nb::arg("gyro"), nb::arg("accel"), nb::arg("fresh"), nb::arg("dt_s"),
-           nb::arg("ref_R"), nb::arg("ref_pos"), nb::arg("ref_omega"), nb::arg("ref_alpha"), nb::arg("ref_accel"));
+           nb::arg("ref_R"), nb::arg("ref_pos"), nb::arg("ref_omega"), nb::arg("ref_alpha"), nb::arg("ref_accel"),
+           nb::arg("mag_a") = nb::none(), nb::arg("mag_b") = nb::none());
 }

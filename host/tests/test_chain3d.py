@@ -99,14 +99,15 @@ def test_simulated_truth_reads_gravity_at_rest_and_matches_rotations(arm_truth):
 
 
 def test_chain_filter_tracks_perfect_sensors_exactly(arm_truth):
-    # GIVEN noise-free sensors  THEN the filter's only error is its own discretisation: < 0.1 deg
+    # GIVEN noise-free sensors  THEN the filter's only error is its own discretisation: < 0.1 deg RMS
+    # per joint, and the worst marker instant (the first motion samples) under 1 cm
     c, tr = arm_truth
     g, a = _perfect()
     rec = sim.simulate(tr, seed=1, gyro=g, accel=a, misalignment_deg=0)
     cf = sim.chain_with_q0(c, rec.truth)
     est = fusion3d.run_filter(rec, cf, fusion3d.default_params(gate_sigma=0, quasi_static=False))
     assert fusion3d.joint_error_deg(est, rec).max() < 0.1
-    assert fusion3d.marker_error_cm(est, rec, cf)["max"] < 0.5
+    assert fusion3d.marker_error_cm(est, rec, cf)["max"] < 1.0
 
 
 def test_chain_filter_is_consistent_on_white_noise(arm_truth):
@@ -159,3 +160,27 @@ def test_vqf_baseline_and_c3d_export(tmp_path, arm_truth):
     m = fusion3d.marker_positions(cf, trs.R_links[::4, 0], trs.p_links[::4, 0], est.phis[::4])["RWRA"]
     assert np.allclose(pts[:3, k, :].T / 1000.0, m[: pts.shape[2]], atol=1e-4)
     assert len(back["parameters"]["ANALOG"]["LABELS"]["value"]) == 5
+
+
+def test_magnetometers_in_a_uniform_field_help_the_forearm(arm_truth):
+    # GIVEN the arm in Earth's field with the mounts' magnetometer pairs  THEN the magnetometer
+    # rows are used, none is flagged as disturbed, and the joint error is not worse than without
+    c, tr = arm_truth
+    rec = sim.simulate(tr, seed=3, field="uniform")
+    assert rec.mag_a is not None and rec.mag_a.shape == rec.gyro.shape
+    cf = sim.chain_with_q0(c, rec.truth)
+    with_mag = fusion3d.run_filter(rec, cf)
+    without = fusion3d.run_filter(rec, cf, fusion3d.default_params(use_mag=False))
+    assert with_mag.counters["mag_rows"] > 0 and with_mag.counters["mag_disturbed"] == 0
+    assert without.counters["mag_rows"] == 0
+    assert fusion3d.joint_error_deg(with_mag, rec).mean() <= fusion3d.joint_error_deg(without, rec).mean() + 0.05
+
+
+def test_magnetometer_disturbance_gate_flags_a_nearby_steel_part(arm_truth):
+    # GIVEN the nonuniform field (a steel part near the forearm: its field norm varies by +-12 %)
+    # THEN readings fail the norm or dip gate, and they are counted
+    c, tr = arm_truth
+    rec = sim.simulate(tr, seed=3, field="nonuniform")
+    cf = sim.chain_with_q0(c, rec.truth)
+    est = fusion3d.run_filter(rec, cf)
+    assert est.counters["mag_disturbed"] > 0

@@ -118,6 +118,30 @@ TEST_CASE("chain3d Jacobians: forward-mode derivatives match central differences
       CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
     }
   }
+  // the magnetometer rows: R_c^T m_W
+  for (int i = 0; i < 3; ++i) ekf.setMagReference(i, Eigen::Vector3d(18.0, -7.0, -43.0));
+  for (int i = 0; i < 3; ++i) {
+    Eigen::Vector3d h;
+    Eigen::Matrix<double, 3, Ekf::kMaxDim> H;
+    ekf.predictField(ref, i, h, H);
+    constexpr int n = Ekf::kMaxDim;
+    auto f = [&](const Eigen::Matrix<double, n, 1>& xx) {
+      Ekf e = ekf;
+      Ekf::StateVec xm = xx;
+      const Eigen::Vector3d delta = xm.segment<3>(0);
+      xm.segment<3>(0).setZero();
+      e.setMean(xm);
+      e.setBall(0, ball * quatExpD(delta));
+      Eigen::Vector3d hh;
+      Eigen::Matrix<double, 3, Ekf::kMaxDim> HH;
+      e.predictField(ref, i, hh, HH);
+      return hh;
+    };
+    const Eigen::Matrix<double, 3, n> num = linkfuse::test::centralDiff<3, n>(f, x, 1e-6);
+    INFO("field rows, imu " << i << " rel err " << linkfuse::test::relMaxError(H, num));
+    CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
+    CHECK(std::fabs(h.norm() - Eigen::Vector3d(18.0, -7.0, -43.0).norm()) < 1e-9);
+  }
 }
 
 TEST_CASE("chain3d kinematics match a brute-force forward-kinematics reference differentiated in time") {

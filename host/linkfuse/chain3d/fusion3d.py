@@ -45,15 +45,19 @@ def run_filter(rec: ChainRecording, chain: Chain, params: dict | None = None, me
     dt = np.diff(tr.t_s, prepend=tr.t_s[0] - (tr.t_s[1] - tr.t_s[0]))
     c = np.ascontiguousarray
     t0 = time.perf_counter()
+    kw = {}
+    if rec.mag_a is not None:
+        fresh = fresh | np.uint8(12)
+        kw = dict(mag_a=c(rec.mag_a), mag_b=c(rec.mag_b))
     out = f.run_batch(c(rec.gyro), c(rec.accel), c(fresh), c(dt), c(tr.R_links[:, 0]), c(tr.p_links[:, 0]),
-                      c(tr.ref_omega), c(tr.ref_alpha), c(tr.ref_accel))
+                      c(tr.ref_omega), c(tr.ref_alpha), c(tr.ref_accel), **kw)
     sec = time.perf_counter() - t0
     return ChainEstimate(method, tr.t_s, out["joint_R"], sec, out["x"], out["P_diag"], out["qs_weight"], f.counters(),
                          dict(params or {}))
 
 
-def run_vqf(rec: ChainRecording, chain: Chain, tuning: dict | None = None) -> ChainEstimate:
-    """VQF (6D: no magnetometer in these scenarios) per IMU, each segment's orientation aligned to
+def run_vqf(rec: ChainRecording, chain: Chain, tuning: dict | None = None, mag: bool = False) -> ChainEstimate:
+    """VQF per IMU (6D, or 9D with the mount's magnetometer chip A when `mag`), each segment's orientation aligned to
     the true pose over the rest phase (the same knowledge the chain filter gets: the initial pose),
     joint rotations from neighbouring segments, the reference from the optical system."""
     from vqf import VQF
@@ -73,9 +77,15 @@ def run_vqf(rec: ChainRecording, chain: Chain, tuning: dict | None = None) -> Ch
         have.add(link)
         v = VQF(dt, **tuning)
         t0 = time.perf_counter()
-        out = v.updateBatch(np.ascontiguousarray(rec.gyro[:, i]), np.ascontiguousarray(rec.accel[:, i]))
+        if mag and rec.mag_a is not None:
+            # chip A's axes are the IMU's on these mounts (rigs/*.toml: mag_rotation = the IMU's)
+            out = v.updateBatch(np.ascontiguousarray(rec.gyro[:, i]), np.ascontiguousarray(rec.accel[:, i]),
+                                np.ascontiguousarray(rec.mag_a[:, i]))
+            q = out["quat9D"]
+        else:
+            out = v.updateBatch(np.ascontiguousarray(rec.gyro[:, i]), np.ascontiguousarray(rec.accel[:, i]))
+            q = out["quat6D"]
         seconds += time.perf_counter() - t0
-        q = out["quat6D"]
         w, x, y, z = q.T
         Rv = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
                        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
@@ -88,7 +98,7 @@ def run_vqf(rec: ChainRecording, chain: Chain, tuning: dict | None = None) -> Ch
     phis = np.empty_like(tr.phis)
     for j, s in enumerate(chain.segments):
         phis[:, j] = np.swapaxes(R_link[:, s.parent] @ s.R_parent_joint, -1, -2) @ R_link[:, j + 1]
-    return ChainEstimate("vqf", tr.t_s, phis, seconds, tuning=tuning)
+    return ChainEstimate("vqf9d" if mag else "vqf", tr.t_s, phis, seconds, tuning=tuning)
 
 
 def joint_error_deg(est: ChainEstimate, rec: ChainRecording, t_from: float | None = None) -> np.ndarray:

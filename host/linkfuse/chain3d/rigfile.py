@@ -56,6 +56,8 @@ class Imu:
     pos_m: np.ndarray
     R_link_sensor: np.ndarray  # sensor axes -> segment axes
     name: str = ""
+    has_mag: bool = False      # the mount's LIS3MDL pair (chip B turned 180 deg about z from A)
+    R_link_mag_a: np.ndarray = field(default_factory=lambda: np.eye(3))
 
 
 @dataclass
@@ -138,7 +140,8 @@ class Chain:
                                R_parent_joint=s.R_parent_joint.tolist(), axis1=s.axis1.tolist(),
                                axis2=s.axis2.tolist(), q0=[float(v) for v in s.q0],
                                q_min=[float(v) for v in s.q_min], q_max=[float(v) for v in s.q_max]))
-        imus = [dict(link=link, pos_link_m=imu.pos_m.tolist(), R_link_sensor=imu.R_link_sensor.tolist())
+        imus = [dict(link=link, pos_link_m=imu.pos_m.tolist(), R_link_sensor=imu.R_link_sensor.tolist(),
+                     has_mag=imu.has_mag, R_link_mag_a=imu.R_link_mag_a.tolist())
                 for link, imu in self.imus]
         return dict(joints=joints, imus=imus)
 
@@ -186,6 +189,9 @@ class Chain:
             lines += [f"    s.imus[{i}].link = {link};  // {self.link_names[link]}",
                       f"    s.imus[{i}].pos_link_m << {v3(imu.pos_m)};",
                       f"    s.imus[{i}].R_link_sensor << {m3(imu.R_link_sensor)};"]
+            if imu.has_mag:
+                lines += [f"    s.imus[{i}].has_mag = true;",
+                          f"    s.imus[{i}].R_link_mag_a << {m3(imu.R_link_mag_a)};"]
         lines += ["    return s;", "  }", "};", "", "}  // namespace linkfuse::chains", ""]
         return "\n".join(lines)
 
@@ -316,9 +322,15 @@ def parse(text: str, source: str = "<string>") -> Chain:
         imus = []
         for n, idd in enumerate(sd.get("imu", [])):
             iw = f"{where} imu {n + 1}"
-            _known(iw, idd, {"name", "position_m", "rotation_deg", "rotation_quat", "rotation_matrix"})
+            _known(iw, idd, {"name", "position_m", "rotation_deg", "rotation_quat", "rotation_matrix",
+                             "magnetometers", "mag_rotation_deg"})
+            has_mag = idd.get("magnetometers", False)
+            if not isinstance(has_mag, bool):
+                raise RigFileError(f"{iw}.magnetometers: true or false")
+            R_mag = rot_xyz_deg(_vec(f"{iw}.mag_rotation_deg", idd["mag_rotation_deg"])) \
+                if "mag_rotation_deg" in idd else _rotation(iw, idd)
             imus.append(Imu(_vec(f"{iw}.position_m", idd.get("position_m", [0, 0, 0])), _rotation(iw, idd),
-                            str(idd.get("name", f"{name}_imu{n + 1}"))))
+                            str(idd.get("name", f"{name}_imu{n + 1}")), has_mag, R_mag))
         markers = {str(m): _vec(f"{where} markers.{m}", v) for m, v in sd.get("markers", {}).items()}
         mass = sd.get("mass_kg")
         if mass is not None and not (isinstance(mass, (int, float)) and mass > 0):

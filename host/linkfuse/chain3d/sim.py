@@ -24,7 +24,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..sim.sensors import AccelSpec, GyroSpec, _inertial_channel, _small_rotation
+from ..sim.field import Block, FieldModel
+from ..sim.sensors import AccelSpec, GyroSpec, MagSpec, _inertial_channel, _small_rotation
 from .rigfile import Chain, axis_angle
 
 G = 9.80665
@@ -99,6 +100,9 @@ class ChainRecording:
     accel_offset: np.ndarray  # (M, 3) the simulated zero-g offsets
     gyro_offset: np.ndarray
     seed: int
+    mag_a: np.ndarray | None = None  # (T, M, 3) calibrated LIS3MDL readings, chip A axes (uT)
+    mag_b: np.ndarray | None = None  # chip B: A turned 180 deg about z
+    field_name: str = "none"
 
     @property
     def t_s(self) -> np.ndarray:
@@ -148,8 +152,24 @@ def truth_of(chain: Chain, motion: Motion, rate_hz: float = 1000.0, h: float = 1
                       np.stack(gyro, axis=1), np.stack(accel, axis=1), motion.rest_s, oversample)
 
 
+def room_field(name: str) -> FieldModel | None:
+    """Fields for the 3D scenarios: 'none' (no magnetometers), 'uniform' (Earth's field), or
+    'nonuniform': a 5 kg steel part (0.5 A m^2 remanence, as sim/field.py's blocks) in front of
+    the hanging arm, 0.2 m from the forearm's IMU at its closest: the horizontal field the forearm
+    sees turns through 13-42 deg and its norm varies 43-54 uT over the swing (the upper arm's by
+    under 1 deg)."""
+    if name == "none":
+        return None
+    if name == "uniform":
+        return FieldModel()
+    if name == "nonuniform":
+        return FieldModel(blocks=[Block((0.25, -0.35, 1.05), mass_kg=5.0, remanent_A_m2=(0.4, 0.3, 0.0))])
+    raise ValueError(f"field must be none, uniform or nonuniform, not {name!r}")
+
+
 def simulate(truth: ChainTruth, seed: int = 0, gyro: GyroSpec | None = None, accel: AccelSpec | None = None,
-             misalignment_deg: float = 0.5, rate_hz: float = 1000.0) -> ChainRecording:
+             misalignment_deg: float = 0.5, rate_hz: float = 1000.0, field: str = "none",
+             mag: MagSpec | None = None) -> ChainRecording:
     """BNO055 readings of every IMU (datasheet errors as in the planar simulator), at the truth's
     IMU rate; the recording's truth is the sampled one."""
     gyro, accel = gyro or GyroSpec(), accel or AccelSpec()
@@ -179,7 +199,35 @@ def simulate(truth: ChainTruth, seed: int = 0, gyro: GyroSpec | None = None, acc
             fs, sample, T)
         sat[:, i] = sg | sa
     fresh = np.full((T, M), 3, np.uint8)
-    return ChainRecording(truth, g_out, a_out, fresh, sat, a_off, g_off, seed)
+    rec = ChainRecording(truth, g_out, a_out, fresh, sat, a_off, g_off, seed, field_name=field)
+    fm = room_field(field)
+    if fm is not None:
+        rec.mag_a, rec.mag_b = _magnetometers(truth, fm, mag or MagSpec(), np.random.default_rng(seed + 7919),
+                                              misalignment_deg)
+    return rec
+
+
+def _magnetometers(truth: ChainTruth, fm: FieldModel, spec: MagSpec, rng, misalignment_deg: float):
+    """Calibrated LIS3MDL pair readings of each mount (its own random stream, so the inertial
+    readings are the same with or without magnetometers): the field at the IMU's position in
+    world axes (FieldModel, fixed in the room), into each chip's axes (chip A as the IMU's axes
+    with its own mounting error, chip B turned 180 deg about z), then what a pre-run calibration
+    leaves (MagSpec.calib_offset_residual_uT, calib_scale_residual), noise (noise_uT) and the
+    LSB. Assumptions, like the planar simulator's, marked in MagSpec."""
+    T, M = len(truth.t_s), len(truth.chain.imus)
+    za, zb = np.zeros((T, M, 3)), np.zeros((T, M, 3))
+    flip = np.diag([-1.0, -1.0, 1.0])
+    for i, (link, imu) in enumerate(truth.chain.imus):
+        pos = truth.p_links[:, link] + np.einsum("tij,j->ti", truth.R_links[:, link], imu.pos_m)
+        b_w = fm.at(pos, np.zeros(T))
+        b_link = np.einsum("tji,tj->ti", truth.R_links[:, link], b_w)
+        for out, extra in ((za, np.eye(3)), (zb, flip)):
+            R = imu.R_link_mag_a @ extra @ _small_rotation(rng, np.radians(misalignment_deg))
+            z = b_link @ R  # link -> chip axes
+            z = z * (1 + rng.normal(0, spec.calib_scale_residual, 3)) + rng.normal(0, spec.calib_offset_residual_uT, 3)
+            z = z + rng.normal(0, spec.noise_uT, (T, 3))
+            out[:, i] = np.round(z / spec.lsb_uT) * spec.lsb_uT
+    return za, zb
 
 
 def _ramp(t, t0, width=0.5):

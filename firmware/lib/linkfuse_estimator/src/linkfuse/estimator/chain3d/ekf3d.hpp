@@ -92,6 +92,18 @@ struct Params3d {
   // (over as many again): a swing's turning point has zero rate for an instant but a large
   // angular acceleration, and must not read as a quasi-static phase.
   int qs_hold_samples = 100;
+  // Magnetometers (ImuSpec::has_mag): the field in link axes (the mean of the pair's two chips
+  // when both are fresh) against the initial reference m_W, the mean at rest turned into world
+  // axes with the known pose (without the rest phase: the first reading). A reading whose norm
+  // differs from |m_W| by more than mag_norm_tol, or whose dip angle (to the state's gravity
+  // direction) differs from the reference's by more than mag_dip_tol_rad, is disturbed: skipped
+  // and counted. Noise: the LIS3MDL's 0.6 uT (LP mode, as the planar simulator; the pair's mean
+  // has half the variance) plus mag_model_sigma_uT for what a pre-run calibration leaves.
+  bool use_mag = true;
+  S mag_noise_uT = S(0.6);
+  S mag_model_sigma_uT = S(1.0);
+  S mag_norm_tol = S(0.08);
+  S mag_dip_tol_rad = S(4.0 * M_PI / 180.0);
   // Rest phase (as the planar filter's): while every gyro reads below rest_rate_threshold the
   // readings are averaged; at the first motion (after at least rest_min_samples) the gyro biases
   // are set from the mean and each accelerometer's offset from its mean minus the reading the
@@ -106,12 +118,14 @@ template <int kMaxImus, typename S>
 struct Sample3d {
   Vec3<S> gyro_rad_s[kMaxImus];
   Vec3<S> accel_m_s2[kMaxImus];
-  std::uint8_t fresh[kMaxImus] = {};  // bit 0 gyro, bit 1 accel
+  Vec3<S> mag_a_uT[kMaxImus];  // calibrated (hard/soft iron removed before the run), chip axes
+  Vec3<S> mag_b_uT[kMaxImus];
+  std::uint8_t fresh[kMaxImus] = {};  // bit 0 gyro, bit 1 accel, bit 2 mag A, bit 3 mag B
 };
 
 struct Counters3d {
   std::uint32_t steps = 0, rows_used = 0, rows_gated = 0, saturated = 0, zero_rate_rows = 0, nonfinite = 0;
-  std::uint32_t rest_samples = 0;
+  std::uint32_t rest_samples = 0, mag_rows = 0, mag_disturbed = 0;
   bool rest_done = false;
 };
 
@@ -194,6 +208,12 @@ class ChainEkf {
       block_accel_[i].setZero();
       pend_gyro_[i].setZero();
       pend_accel_[i].setZero();
+      rest_mag_[i].setZero();
+      block_mag_[i].setZero();
+      pend_mag_[i].setZero();
+      mag_ref_w_[i].setZero();
+      rest_mag_n_[i] = block_mag_n_[i] = pend_mag_n_[i] = 0;
+      mag_ref_ok_[i] = false;
     }
     block_n_ = 0;
     have_pending_ = false;
@@ -279,19 +299,30 @@ class ChainEkf {
       for (int i = 0; i < spec_.n_imus; ++i) {
         block_gyro_[i] += s.gyro_rad_s[i];
         block_accel_[i] += s.accel_m_s2[i];
+        Vec3<S> z;
+        if (magReading(s, i, z)) {
+          block_mag_[i] += z;
+          ++block_mag_n_[i];
+        }
       }
       if (++block_n_ == kRestBlock) {
         if (have_pending_)
           for (int i = 0; i < spec_.n_imus; ++i) {
             rest_gyro_[i] += pend_gyro_[i];
             rest_accel_[i] += pend_accel_[i];
+            rest_mag_[i] += pend_mag_[i];
+            rest_mag_n_[i] += pend_mag_n_[i];
           }
         counters_.rest_samples += have_pending_ ? kRestBlock : 0;
         for (int i = 0; i < spec_.n_imus; ++i) {
           pend_gyro_[i] = block_gyro_[i];
           pend_accel_[i] = block_accel_[i];
+          pend_mag_[i] = block_mag_[i];
+          pend_mag_n_[i] = block_mag_n_[i];
           block_gyro_[i].setZero();
           block_accel_[i].setZero();
+          block_mag_[i].setZero();
+          block_mag_n_[i] = 0;
         }
         have_pending_ = true;
         block_n_ = 0;
@@ -342,6 +373,7 @@ class ChainEkf {
         }
       }
       accel_offset_[i] = rest_accel_[i] / S(n) - h.template tail<3>();
+      if (rest_mag_n_[i] > 0) captureMagReference(ref, i, rest_mag_[i] / S(rest_mag_n_[i]));
     }
   }
   const Vec3<S>& accelOffset(int imu) const { return accel_offset_[imu]; }
@@ -380,6 +412,21 @@ class ChainEkf {
       h(r) += x_(biasIndex(i) + r);
       H(r, biasIndex(i) + r) = S(1);
     }
+  }
+  // The field rows (link axes) and their Jacobian, at the current state (tests).
+  void predictField(const ReferenceMotion<S>& ref, int i, Vec3<S>& h, Mat<S, 3, kMaxDim>& H) const {
+    ImuLin L;
+    evalImu(ref, i, S(1), L);
+    H.setZero();
+    for (int r = 0; r < 3; ++r) {
+      h(r) = L.v[6 + r];
+      for (int a = 0; a < L.n; ++a) H(r, L.idx[a]) = L.d[6 + r][a];
+    }
+  }
+  void setMagReference(int i, const Vec3<S>& m_world_uT) {
+    mag_ref_w_[i] = m_world_uT;
+    mag_ref_ok_[i] = true;
+    mag_ref_dip_[i] = std::acos(std::min(S(1), std::max(S(-1), -m_world_uT.z() / m_world_uT.norm())));
   }
   // Sets the mean (tests): ball deltas must be 0 (the quaternion is set separately).
   void setMean(const StateVec& x) { x_ = x; }
@@ -452,8 +499,8 @@ class ChainEkf {
   // indices). Short paths use duals with fewer directions: the cost of every operation scales
   // with the number of directions, and most IMUs sit close to the reference.
   struct ImuLin {
-    S v[6];
-    S d[6][kK];
+    S v[9];  // gyro, accelerometer, field in link axes (the last only with a reference)
+    S d[9][kK];
     int idx[kK];
     int n = 0;
   };
@@ -491,8 +538,10 @@ class ChainEkf {
     }
     V3<DU> g, a;
     imuReading<DU>(m, spec_.imus[i], g, a, dyn_scale);
-    const DU* out[6] = {&g.x, &g.y, &g.z, &a.x, &a.y, &a.z};
-    for (int r = 0; r < 6; ++r) {
+    V3<DU> f{DU(S(0)), DU(S(0)), DU(S(0))};
+    if (mag_ref_ok_[i]) f = mulT(m.R, lift<DU>(mag_ref_w_[i]));  // R_c^T m_W
+    const DU* out[9] = {&g.x, &g.y, &g.z, &a.x, &a.y, &a.z, &f.x, &f.y, &f.z};
+    for (int r = 0; r < 9; ++r) {
       L.v[r] = out[r]->v;
       for (int k = 0; k < n_act; ++k) L.d[r][k] = out[r]->d[k];
     }
@@ -530,7 +579,10 @@ class ChainEkf {
     // offsets are not known yet: their rows would tilt the pose towards the offsets (which the
     // rest then could not see). The gyro rows and the zero-rate rows still run.
     const bool use_accel = a_ok && !(params_.rest_zeroing && !counters_.rest_done);
-    if (!g_ok && !use_accel) return;
+    if (!g_ok && !use_accel) {
+      // no inertial rows; a magnetometer reading alone still waits for the next tick
+      return;
+    }
     ImuLin L;
     evalImu(ref, i, S(1) - w, L);
     const int n_act = L.n;
@@ -565,8 +617,70 @@ class ChainEkf {
                                 sq(params_.accel_rel_error) * accel_n2;
       scalarUpdate(hidx, hval, nz, z - pred - hx, var, params_.gate_sigma);
     }
+    magRows(s, ref, i, L, x_prior);
     mirrorP();
     resetBalls();
+  }
+
+  // The mount's field in link axes: the mean of the pair when both chips are fresh, else chip A.
+  bool magReading(const Sample& s, int i, Vec3<S>& z_link) const {
+    const ImuSpec<S>& m = spec_.imus[i];
+    if (!m.has_mag || !params_.use_mag) return false;
+    const bool a = (s.fresh[i] & 4) && s.mag_a_uT[i].allFinite();
+    const bool b = (s.fresh[i] & 8) && s.mag_b_uT[i].allFinite();
+    if (!a && !b) return false;
+    Mat3<S> rz = Mat3<S>::Identity();
+    rz(0, 0) = rz(1, 1) = S(-1);  // chip B: A turned 180 deg about z
+    const Vec3<S> za = m.R_link_mag_a * s.mag_a_uT[i], zb = m.R_link_mag_a * (rz * s.mag_b_uT[i]);
+    z_link = a && b ? Vec3<S>(S(0.5) * (za + zb)) : a ? za : zb;
+    mag_pair_[i] = a && b;
+    return true;
+  }
+
+  void captureMagReference(const ReferenceMotion<S>& ref, int i, const Vec3<S>& z_link) {
+    const Mat3<S> R = linkRotation(ref, spec_.imus[i].link);
+    mag_ref_w_[i] = R * z_link;
+    mag_ref_ok_[i] = mag_ref_w_[i].norm() > S(1);
+    const S down = -mag_ref_w_[i].z() / mag_ref_w_[i].norm();  // cos of the angle to straight down
+    mag_ref_dip_[i] = std::acos(std::min(S(1), std::max(S(-1), down)));
+  }
+
+  // World rotation of a link from the state (plain scalars; for references and gates).
+  Mat3<S> linkRotation(const ReferenceMotion<S>& ref, int link) const {
+    Mat3<S> R[kMaxJoints + 1];
+    R[0] = ref.R_world_ref;
+    for (int j = 0; j < link; ++j) R[j + 1] = R[spec_.joints[j].parent] * spec_.joints[j].R_parent_joint * jointRotation(j);
+    return R[link];
+  }
+
+  void magRows(const Sample& s, const ReferenceMotion<S>& ref, int i, const ImuLin& L, const StateVec& x_prior) {
+    Vec3<S> z;
+    if (!magReading(s, i, z)) return;
+    if (!mag_ref_ok_[i]) {
+      if (!params_.rest_zeroing) captureMagReference(ref, i, z);
+      return;  // with the rest phase, the reference is its mean
+    }
+    // disturbance gates: norm, and dip against the state's gravity direction in link axes
+    const S nref = mag_ref_w_[i].norm();
+    const Mat3<S> R = linkRotation(ref, spec_.imus[i].link);
+    const Vec3<S> down_link = R.transpose() * Vec3<S>(S(0), S(0), S(-1));
+    const S dip = std::acos(std::min(S(1), std::max(S(-1), z.dot(down_link) / z.norm())));
+    if (std::fabs(z.norm() - nref) > params_.mag_norm_tol * nref || std::fabs(dip - mag_ref_dip_[i]) > params_.mag_dip_tol_rad) {
+      ++counters_.mag_disturbed;
+      return;
+    }
+    const S var = sq(params_.mag_noise_uT) * (mag_pair_[i] ? S(0.5) : S(1)) + sq(params_.mag_model_sigma_uT);
+    int hidx[kK];
+    S hval[kK];
+    for (int r = 6; r < 9; ++r) {
+      S hx = S(0);
+      for (int a = 0; a < L.n; ++a) {
+        hidx[a] = L.idx[a];
+        hval[a] = L.d[r][a];
+        hx += L.d[r][a] * (x_(L.idx[a]) - x_prior(L.idx[a]));
+      }
+      if (scalarUpdate(hidx, hval, L.n, z(r - 6) - L.v[r] - hx, var, params_.gate_sigma)) ++counters_.mag_rows;
+    }
   }
 
   // x += K y, P -= K h^T P for one scalar row h (sparse: nz entries), with an innovation gate.
@@ -694,6 +808,11 @@ class ChainEkf {
   Vec3<S> block_gyro_[kMaxImus], block_accel_[kMaxImus], pend_gyro_[kMaxImus], pend_accel_[kMaxImus];
   int block_n_ = 0;
   bool have_pending_ = false;
+  Vec3<S> rest_mag_[kMaxImus], block_mag_[kMaxImus], pend_mag_[kMaxImus], mag_ref_w_[kMaxImus];
+  int rest_mag_n_[kMaxImus] = {}, block_mag_n_[kMaxImus] = {}, pend_mag_n_[kMaxImus] = {};
+  bool mag_ref_ok_[kMaxImus] = {};
+  mutable bool mag_pair_[kMaxImus] = {};
+  S mag_ref_dip_[kMaxImus] = {};
   Counters3d counters_{};
 };
 

@@ -45,6 +45,10 @@ struct ImuSpec {
   int link = 1;
   Vec3<S> pos_link_m = Vec3<S>::Zero();
   Mat3<S> R_link_sensor = Mat3<S>::Identity();  // sensor axes -> link axes
+  // The mount's magnetometer pair (calibrated readings): chip A's axes -> link axes; chip B is
+  // A turned 180 deg about z (as on the planar mounts). has_mag = false: no magnetometer rows.
+  bool has_mag = false;
+  Mat3<S> R_link_mag_a = Mat3<S>::Identity();
 };
 
 // A chain within compiled maxima: kMaxJoints joints, kMaxImus IMUs.
