@@ -1,6 +1,6 @@
 """3D chain benchmark (issue #9): the C++ chain filter against VQF per segment on simulated 3D
-runs (rigs/arm5.toml arm swing, rigs/dummy12.toml sled pulse), both tuned on their own grids on a
-tuning seed, evaluated on other seeds. Prints and writes joint-rotation RMSE per joint, segment
+runs (rigs/arm5.toml arm swing in a uniform and a nonuniform field, rigs/dummy12.toml sled
+pulse), each tuned on its own grid on a tuning seed, evaluated on other seeds. Prints and writes joint-rotation RMSE per joint, segment
 orientation RMSE, marker position error, and the wall-time cost.
 
     linkfuse bench chain3d --out docs/chain3d --seeds 3
@@ -20,8 +20,14 @@ from ..paths import REPO_ROOT
 
 TUNING_SEED = 100
 CHAIN_GRID = [dict(jerk_psd=q, accel_model_sigma_m_s2=a) for q in (1e3, 1e4, 1e5, 1e6, 1e7) for a in (0.5, 2.0, 5.0)]
+# with magnetometers, their trust as well (what a pre-run calibration and the field leave, uT)
+CHAIN_MAG_GRID = [dict(g, mag_model_sigma_uT=m) for g in CHAIN_GRID if g["accel_model_sigma_m_s2"] < 5
+                  for m in (1.0, 5.0, 20.0)]
 VQF_GRID = [dict(tauAcc=t, restBiasEstEnabled=r, motionBiasEstEnabled=m) for t in (0.5, 1.0, 3.0, 10.0)
             for r in (True, False) for m in (True, False)]
+# VQF 9D: its magnetometer time constant and disturbance rejection instead of the bias switches
+VQF9_GRID = [dict(tauAcc=t, tauMag=m, magDistRejectionEnabled=d) for t in (1.0, 3.0) for m in (3.0, 9.0, 30.0)
+             for d in (True, False)]
 ABLATION = {"chain3d": {}, "chain3d, no quasi-static mode": {"quasi_static": False},
             "chain3d, no rest phase": {"rest_zeroing": False},
             "chain3d, constant-rate model": {"order": 1}}
@@ -32,15 +38,21 @@ def _progress(msg: str) -> None:
 
 
 def scenarios():
+    """(title, chain, motion, field): the arm in both fields with magnetometers, the dummy's sled
+    pulse without (its field is not simulated)."""
     root = REPO_ROOT
     arm = rigfile.load(root / "rigs" / "arm5.toml")
     dummy = rigfile.load(root / "rigs" / "dummy12.toml")
-    return [("arm5 swing (21 s)", arm, sim.arm_swing(arm)), ("dummy12 sled pulse (3 s)", dummy, sim.dummy_sled(dummy))]
+    return [("arm5 swing (21 s), uniform field", arm, sim.arm_swing(arm), "uniform"),
+            ("arm5 swing (21 s), nonuniform field", arm, sim.arm_swing(arm), "nonuniform"),
+            ("dummy12 sled pulse (3 s), no magnetometers", dummy, sim.dummy_sled(dummy), "none")]
 
 
 def _run(method: str, rec, chain, tuning: dict):
     if method == "vqf":
         return fusion3d.run_vqf(rec, chain, tuning)
+    if method == "vqf9d":
+        return fusion3d.run_vqf(rec, chain, tuning, mag=True)
     return fusion3d.run_filter(rec, chain, fusion3d.default_params(**tuning), method)
 
 
@@ -61,20 +73,32 @@ def run(out_dir: Path, seeds: int = 3) -> dict:
     out_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     rows, tuned_all = [], {}
-    for title, chain, motion in scenarios():
+    truths = {}
+    for title, chain, motion, fld in scenarios():
         _progress(f"{title}: simulating the truth")
-        truth = sim.truth_of(chain, motion)
+        key = (chain.name, motion.name)
+        if key not in truths:
+            truths[key] = sim.truth_of(chain, motion)
+        truth = truths[key]
         chain_f = sim.chain_with_q0(chain, truth.sampled())
-        tune_rec = sim.simulate(truth, seed=TUNING_SEED)
+        tune_rec = sim.simulate(truth, seed=TUNING_SEED, field=fld)
         tuned = {}
-        for m, grid in (("chain3d", CHAIN_GRID), ("vqf", VQF_GRID)):
+        kinds = [("chain3d", CHAIN_GRID if fld == "none" else CHAIN_MAG_GRID), ("vqf", VQF_GRID)]
+        if fld != "none":
+            kinds.append(("vqf9d", VQF9_GRID))
+        for m, grid in kinds:
             tuned[m], e = _tune(m, tune_rec, chain_f, grid)
             _progress(f"  tuned {m:<8} {json.dumps(tuned[m])} (tuning mean joint error {e:.2f} deg)")
         tuned_all[title] = tuned
         for seed in range(1, seeds + 1):
-            rec = sim.simulate(truth, seed=seed)
-            methods = [(name, "chain3d", {**tuned["chain3d"], **extra}) for name, extra in ABLATION.items()]
-            methods.append(("VQF per segment", "vqf", tuned["vqf"]))
+            rec = sim.simulate(truth, seed=seed, field=fld)
+            ablation = dict(ABLATION)
+            if fld != "none":
+                ablation["chain3d, no magnetometers"] = {"use_mag": False}
+            methods = [(name, "chain3d", {**tuned["chain3d"], **extra}) for name, extra in ablation.items()]
+            methods.append(("VQF per segment (6D)", "vqf", tuned["vqf"]))
+            if fld != "none":
+                methods.append(("VQF per segment (9D)", "vqf9d", tuned["vqf9d"]))
             for name, kind, tuning in methods:
                 est = _run(kind, rec, chain_f, tuning)
                 je = fusion3d.joint_error_deg(est, rec)
