@@ -126,13 +126,30 @@ def _chain_simulate(args) -> int:
     truth = sim.truth_of(c, motion)
     rec = sim.simulate(truth, seed=args.seed)
     cf = sim.chain_with_q0(c, rec.truth)
-    est = fusion3d.run_filter(rec, cf)
+    ref = None
+    if args.motive:
+        from .analysis.optitrack import fill_gaps, read_motive_csv
+        from .chain3d import optitrack3d
+
+        optitrack3d.write_motive_csv_3d(args.motive, truth, seed=args.seed)
+        take = read_motive_csv(args.motive)
+        gaps = fill_gaps(take)
+        ref = optitrack3d.reference_from_take(take, c.reference, rec.t_s, window_s=args.ref_window)
+        print(f"wrote and read back {args.motive}: {len(take.t_s)} frames at {take.rate_hz:g} Hz, "
+              f"{gaps.filled} lost frames filled; the reference's motion from rigid body {c.reference!r}",
+              file=sys.stderr)
+    est = fusion3d.run_filter(rec, cf, reference=ref)
     vqf = fusion3d.run_vqf(rec, cf)
     for name, e in (("chain3d", est), ("VQF (defaults)", vqf)):
         je = fusion3d.joint_error_deg(e, rec)
         me = fusion3d.marker_error_cm(e, rec, cf)
         print(f"{name:<16} joint RMSE (deg): " + ", ".join(f"{s.name} {v:.2f}" for s, v in zip(c.segments, je))
               + f"; markers worst {me['max']:.1f} cm")
+    if args.motive:
+        le = optitrack3d.compare_take(est, cf, take, {s.name: s.name for s in c.segments}, ref,
+                                      rest_s=rec.truth.rest_s)
+        print(f"chain3d vs the take's rigid bodies ({le.frames} frames): " + ", ".join(
+            f"{k} {le.orientation_deg[k]:.2f} deg / {le.position_cm[k]:.2f} cm" for k in le.orientation_deg))
     if args.c3d:
         from .chain3d.export import write_c3d
 
@@ -235,6 +252,12 @@ def main(argv: list[str] | None = None) -> int:
     cd.add_argument("rig", help="rigs/arm5.toml or rigs/dummy12.toml (their scenarios)")
     cd.add_argument("--seed", type=int, default=1)
     cd.add_argument("--c3d", default=None, help="write the estimated markers and joint angles to this C3D file")
+    cd.add_argument("--motive", default=None,
+                    help="also write the run as a Motive CSV take (one rigid body per link), read it back, take "
+                         "the reference's motion from it and report per-link errors against its rigid bodies")
+    cd.add_argument("--ref-window", type=float, default=0.05,
+                    help="with --motive: Savitzky-Golay window (s) for the reference's rates and accelerations "
+                         "(0.05 follows a crash pulse; a slowly moving reference wants 0.2, docs/chain3d)")
     cd.set_defaults(func=_chain_simulate)
 
     c = sub.add_parser("capture", help="record the CAN stream into a session folder (= host/capture.py)")

@@ -184,3 +184,35 @@ def test_magnetometer_disturbance_gate_flags_a_nearby_steel_part(arm_truth):
     cf = sim.chain_with_q0(c, rec.truth)
     est = fusion3d.run_filter(rec, cf)
     assert est.counters["mag_disturbed"] > 0
+
+
+def test_motive_take_round_trip_gives_the_reference_and_per_link_errors(tmp_path, arm_truth):
+    # GIVEN the run written as a Motive take (Y-up, mm, random body axes and pivots for the
+    # segments, lost frames) and read back  THEN the reference's pose from it is within the
+    # camera noise, a perfect estimate compares to the take within that noise, and the filter's
+    # errors against the take agree with its errors against the simulator's truth
+    from linkfuse.analysis.optitrack import fill_gaps, read_motive_csv
+    from linkfuse.chain3d import optitrack3d as o3
+
+    c, tr = arm_truth
+    rec = sim.simulate(tr, seed=4)
+    cf = sim.chain_with_q0(c, rec.truth)
+    path = o3.write_motive_csv_3d(tmp_path / "take.csv", tr, seed=4)
+    take = read_motive_csv(path)
+    assert set(take.bodies) == {"chest", "upper_arm", "forearm"}
+    fill_gaps(take)
+    ref = o3.reference_from_take(take, "chest", rec.t_s, window_s=0.2)
+    trs = rec.truth
+    ang = np.degrees(np.linalg.norm(sim._log(np.swapaxes(ref.R, -1, -2) @ trs.R_links[:, 0]), axis=1))
+    assert ang.max() < 0.5 and np.abs(ref.pos - trs.p_links[:, 0]).max() < 2e-3
+    bodies = {"upper_arm": "upper_arm", "forearm": "forearm"}
+    perfect = fusion3d.ChainEstimate("truth", trs.t_s, trs.phis)
+    le0 = o3.compare_take(perfect, cf, take, bodies, ref)
+    assert max(le0.orientation_deg.values()) < 0.5 and max(le0.position_cm.values()) < 0.3
+    est = fusion3d.run_filter(rec, cf, reference=ref)
+    le = o3.compare_take(est, cf, take, bodies, ref)
+    seg = fusion3d.segment_error_deg(est, rec, cf)
+    for k, name in enumerate(["upper_arm", "forearm"]):
+        assert abs(le.orientation_deg[name] - seg[k]) < 0.4
+    with pytest.raises(KeyError, match="not in the take"):
+        o3.body_pose_world(take, "pelvis")

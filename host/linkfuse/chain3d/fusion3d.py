@@ -36,10 +36,16 @@ def default_params(**overrides) -> dict:
     return p
 
 
-def run_filter(rec: ChainRecording, chain: Chain, params: dict | None = None, method: str = "chain3d") -> ChainEstimate:
-    """The firmware's 3D filter on a recording; the reference link's motion from the truth (the
-    optical system), the initial pose from `chain` (q0)."""
+def run_filter(rec: ChainRecording, chain: Chain, params: dict | None = None, method: str = "chain3d",
+               reference=None) -> ChainEstimate:
+    """The firmware's 3D filter on a recording; the reference link's motion from `reference` (a
+    chain3d.optitrack3d.ReferenceTrack from a Motive take) or else the simulator's truth, the
+    initial pose from `chain` (q0)."""
     tr = rec.truth
+    ref = reference
+    R_ref, p_ref = (ref.R, ref.pos) if ref is not None else (tr.R_links[:, 0], tr.p_links[:, 0])
+    w_ref, al_ref, a_ref = (ref.omega, ref.alpha, ref.accel) if ref is not None else (tr.ref_omega, tr.ref_alpha,
+                                                                                      tr.ref_accel)
     f = _core.Chain3d(chain.to_core(), params or default_params())
     fresh = np.where(rec.saturated, 0, rec.fresh).astype(np.uint8)
     dt = np.diff(tr.t_s, prepend=tr.t_s[0] - (tr.t_s[1] - tr.t_s[0]))
@@ -49,8 +55,8 @@ def run_filter(rec: ChainRecording, chain: Chain, params: dict | None = None, me
     if rec.mag_a is not None:
         fresh = fresh | np.uint8(12)
         kw = dict(mag_a=c(rec.mag_a), mag_b=c(rec.mag_b))
-    out = f.run_batch(c(rec.gyro), c(rec.accel), c(fresh), c(dt), c(tr.R_links[:, 0]), c(tr.p_links[:, 0]),
-                      c(tr.ref_omega), c(tr.ref_alpha), c(tr.ref_accel), **kw)
+    out = f.run_batch(c(rec.gyro), c(rec.accel), c(fresh), c(dt), c(R_ref), c(p_ref), c(w_ref), c(al_ref), c(a_ref),
+                      **kw)
     sec = time.perf_counter() - t0
     return ChainEstimate(method, tr.t_s, out["joint_R"], sec, out["x"], out["P_diag"], out["qs_weight"], f.counters(),
                          dict(params or {}))

@@ -60,9 +60,15 @@ def motive_bodies(truth: RigTruth, rate_hz: float = 240.0, clock_offset_s: float
 
 def write_motive_csv(path: str | Path, truth: RigTruth, rate_hz: float = 240.0, clock_offset_s: float = 0.137,
                      seed: int = 0, take_name: str = "sled_run", start_time: datetime | None = None) -> Path:
-    path = Path(path)
     t_frames, bodies, missing = motive_bodies(truth, rate_hz, clock_offset_s, seed)
-    n = len(t_frames)
+    return write_bodies_csv(path, len(t_frames), rate_hz, bodies, missing, seed, take_name, start_time)
+
+
+def write_bodies_csv(path: str | Path, n: int, rate_hz: float, bodies: dict, missing: dict, seed: int = 0,
+                     take_name: str = "take", start_time: datetime | None = None) -> Path:
+    """A Motive 1.23 CSV of rigid bodies: name -> (quat_xyzw (n, 4), pos_mm (n, 3)) in Motive axes,
+    missing: name -> (n,) bool (written as empty fields)."""
+    path = Path(path)
     start = (start_time or datetime(2026, 12, 13, 14, 5, 33, 250000)).strftime("%Y-%m-%d %I.%M.%S.%f")[:-3]
     start += " PM" if (start_time or datetime(2026, 12, 13, 14)).hour >= 12 else " AM"
     names = list(bodies)
