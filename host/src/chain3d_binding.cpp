@@ -22,7 +22,7 @@ using namespace linkfuse::est::c3d;
 namespace {
 
 // Host maxima: the 12-DoF dummy with room (joints, DoF, IMUs, coordinates on one path).
-using HostEkf = ChainEkf<12, 24, 12, 12, double>;  // P: 108 x 108
+using HostEkf = ChainEkf<12, 24, 8, 12, double>;  // P: 120 x 120 (with field states)
 
 template <typename T>
 using Arr = nb::ndarray<T, nb::numpy, nb::c_contig, nb::device::cpu>;
@@ -56,7 +56,7 @@ HostEkf::Spec specFromDict(const nb::dict& d) {
   HostEkf::Spec s;
   nb::list joints = nb::cast<nb::list>(d["joints"]);
   nb::list imus = nb::cast<nb::list>(d["imus"]);
-  if (nb::len(joints) > 12 || nb::len(imus) > 12) throw std::invalid_argument("chain too large for the host build (12 joints, 12 IMUs)");
+  if (nb::len(joints) > 12 || nb::len(imus) > 8) throw std::invalid_argument("chain too large for the host build (12 joints, 8 IMUs)");
   s.n_joints = int(nb::len(joints));
   s.n_imus = int(nb::len(imus));
   for (int j = 0; j < s.n_joints; ++j) {
@@ -95,7 +95,7 @@ HostEkf::Spec specFromDict(const nb::dict& d) {
   X(jerk_psd) X(accel_psd) X(gyro_noise_rad_s) X(accel_noise_m_s2) X(gyro_range_rad_s) X(accel_range_m_s2)       \
   X(saturation_margin) X(sigma0_q_rad) X(sigma0_rate_rad_s) X(sigma0_acc_rad_s2) X(sigma0_gyro_bias_rad_s)       \
   X(gyro_bias_rw_rad_s_sqrt_s) X(gate_sigma) X(qs_force_tol_m_s2) X(qs_rate_tol_rad_s) X(qs_zero_rate_sigma_rad_s) \
-  X(qs_zero_acc_sigma_rad_s2) X(rest_rate_threshold_rad_s) X(gyro_rel_error) X(accel_rel_error) X(accel_model_sigma_m_s2) X(qs_zero_rate_tol_rad_s) X(mag_noise_uT) X(mag_model_sigma_uT) X(mag_norm_tol) X(mag_dip_tol_rad)
+  X(qs_zero_acc_sigma_rad_s2) X(rest_rate_threshold_rad_s) X(gyro_rel_error) X(accel_rel_error) X(accel_model_sigma_m_s2) X(qs_zero_rate_tol_rad_s) X(mag_noise_uT) X(mag_model_sigma_uT) X(mag_norm_tol) X(mag_dip_tol_rad) X(mag_field_var_per_m) X(mag_field_rw_uT_sqrt_s)
 
 Params3d<double> paramsFromDict(const nb::dict& d) {
   Params3d<double> p;
@@ -116,6 +116,7 @@ Params3d<double> paramsFromDict(const nb::dict& d) {
     if (k == "rest_min_samples") p.rest_min_samples = nb::cast<int>(item.second), known = true;
     if (k == "qs_hold_samples") p.qs_hold_samples = nb::cast<int>(item.second), known = true;
     if (k == "use_mag") p.use_mag = nb::cast<bool>(item.second), known = true;
+    if (k == "mag_field_state") p.mag_field_state = nb::cast<bool>(item.second), known = true;
     if (!known) throw std::invalid_argument("unknown chain3d parameter: " + k);
   }
   return p;
@@ -133,6 +134,7 @@ nb::dict paramsToDict(const Params3d<double>& p) {
   d["rest_min_samples"] = p.rest_min_samples;
   d["qs_hold_samples"] = p.qs_hold_samples;
   d["use_mag"] = p.use_mag;
+  d["mag_field_state"] = p.mag_field_state;
   return d;
 }
 

@@ -216,3 +216,20 @@ def test_motive_take_round_trip_gives_the_reference_and_per_link_errors(tmp_path
         assert abs(le.orientation_deg[name] - seg[k]) < 0.4
     with pytest.raises(KeyError, match="not in the take"):
         o3.body_pose_world(take, "pelvis")
+
+
+def test_field_state_magnetometers_do_not_follow_a_distorted_field_into_the_pose(arm_truth):
+    # GIVEN the nonuniform field  THEN with field states (variance growing with the distance the
+    # mount travels) the joint error is within 0.15 deg of the run without magnetometers, where
+    # the fixed initial reference is pulled further off
+    c, tr = arm_truth
+    rec = sim.simulate(tr, seed=5, field="nonuniform")
+    cf = sim.chain_with_q0(c, rec.truth)
+    base = dict(jerk_psd=1e5)
+    e_none = fusion3d.joint_error_deg(fusion3d.run_filter(rec, cf, fusion3d.default_params(use_mag=False, **base)), rec)
+    e_init = fusion3d.joint_error_deg(fusion3d.run_filter(rec, cf, fusion3d.default_params(**base)), rec)
+    est_f = fusion3d.run_filter(rec, cf, fusion3d.default_params(mag_field_state=True, mag_field_var_per_m=200.0, **base))
+    e_field = fusion3d.joint_error_deg(est_f, rec)
+    assert est_f.counters["mag_rows"] > 0
+    assert e_field.max() < e_none.max() + 0.15
+    assert e_field.max() < e_init.max()

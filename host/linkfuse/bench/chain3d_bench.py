@@ -25,6 +25,9 @@ CHAIN_MAG_GRID = [dict(g, mag_model_sigma_uT=m) for g in CHAIN_GRID if g["accel_
                   for m in (1.0, 5.0, 20.0)]
 VQF_GRID = [dict(tauAcc=t, restBiasEstEnabled=r, motionBiasEstEnabled=m) for t in (0.5, 1.0, 3.0, 10.0)
             for r in (True, False) for m in (True, False)]
+# the field-state magnetometer model: its variance per metre instead of the magnetometer trust
+CHAIN_FIELD_GRID = [dict(g, mag_field_state=True, mag_field_var_per_m=v) for g in CHAIN_GRID
+                    if g["accel_model_sigma_m_s2"] < 5 for v in (2.0, 20.0, 200.0)]
 # VQF 9D: its magnetometer time constant and disturbance rejection instead of the bias switches
 VQF9_GRID = [dict(tauAcc=t, tauMag=m, magDistRejectionEnabled=d) for t in (1.0, 3.0) for m in (3.0, 9.0, 30.0)
              for d in (True, False)]
@@ -49,6 +52,8 @@ def scenarios():
 
 
 def _run(method: str, rec, chain, tuning: dict):
+    if method == "chain3d+field":
+        method = "chain3d"
     if method == "vqf":
         return fusion3d.run_vqf(rec, chain, tuning)
     if method == "vqf9d":
@@ -85,7 +90,7 @@ def run(out_dir: Path, seeds: int = 3) -> dict:
         tuned = {}
         kinds = [("chain3d", CHAIN_GRID if fld == "none" else CHAIN_MAG_GRID), ("vqf", VQF_GRID)]
         if fld != "none":
-            kinds.append(("vqf9d", VQF9_GRID))
+            kinds += [("chain3d+field", CHAIN_FIELD_GRID), ("vqf9d", VQF9_GRID)]
         for m, grid in kinds:
             tuned[m], e = _tune(m, tune_rec, chain_f, grid)
             _progress(f"  tuned {m:<8} {json.dumps(tuned[m])} (tuning mean joint error {e:.2f} deg)")
@@ -96,6 +101,8 @@ def run(out_dir: Path, seeds: int = 3) -> dict:
             if fld != "none":
                 ablation["chain3d, no magnetometers"] = {"use_mag": False}
             methods = [(name, "chain3d", {**tuned["chain3d"], **extra}) for name, extra in ablation.items()]
+            if fld != "none":
+                methods.append(("chain3d, field-state magnetometers", "chain3d", tuned["chain3d+field"]))
             methods.append(("VQF per segment (6D)", "vqf", tuned["vqf"]))
             if fld != "none":
                 methods.append(("VQF per segment (9D)", "vqf9d", tuned["vqf9d"]))

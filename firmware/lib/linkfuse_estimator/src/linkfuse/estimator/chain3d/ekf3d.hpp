@@ -7,6 +7,11 @@
 //   [D, 2D)       joint rates (ball: relative angular velocity in child axes)
 //   [2D, 3D)      joint accelerations (constant-acceleration model; held at 0 with order 1)
 //   [3D, 3D+3M)   gyro biases of the M IMUs (sensor axes)
+//   [3D+3M, +3M)  with the field-state magnetometer model: the field at each mount in world
+//                 axes (uT), a random walk whose variance grows with the distance the mount
+//                 travels relative to the reference (the steel that distorts the field moves with
+//                 the rig); its limits are the initial reference (no growth) and a field that is
+//                 relearnt as fast as it changes
 // Process: per coordinate a constant-acceleration (white jerk) or constant-rate (white
 // acceleration) kinematic model; a ball joint integrates its quaternion with the rate, and its
 // error transforms with Exp(Delta)^T (right error). The planar Lagrangian model stays in ekf.hpp.
@@ -104,6 +109,10 @@ struct Params3d {
   S mag_model_sigma_uT = S(1.0);
   S mag_norm_tol = S(0.08);
   S mag_dip_tol_rad = S(4.0 * M_PI / 180.0);
+  // Field-state model (a state per mount: see the layout above) instead of the fixed reference.
+  bool mag_field_state = false;
+  S mag_field_var_per_m = S(20.0);     // uT^2 per metre travelled relative to the reference
+  S mag_field_rw_uT_sqrt_s = S(0.05);  // slow drift in time
   // Rest phase (as the planar filter's): while every gyro reads below rest_rate_threshold the
   // readings are averaged; at the first motion (after at least rest_min_samples) the gyro biases
   // are set from the mean and each accelerometer's offset from its mean minus the reading the
@@ -132,7 +141,7 @@ struct Counters3d {
 template <int kMaxJoints, int kMaxDof, int kMaxImus, int kMaxPathDof, typename S = float>
 class ChainEkf {
  public:
-  static constexpr int kMaxDim = 3 * kMaxDof + 3 * kMaxImus;
+  static constexpr int kMaxDim = 3 * kMaxDof + 6 * kMaxImus;
   static constexpr int kK = 3 * kMaxPathDof;  // differentiation directions per IMU
   using Spec = ChainSpec<kMaxJoints, kMaxImus, S>;
   using D = Dual<S, kK>;
@@ -175,7 +184,7 @@ class ChainEkf {
     spec_ = spec;
     params_ = params;
     dof_ = off;
-    dim_ = 3 * dof_ + 3 * spec.n_imus;
+    dim_ = 3 * dof_ + 3 * spec.n_imus + (params.mag_field_state ? 3 * spec.n_imus : 0);
     reset();
     return SetupError::kOk;
   }
@@ -197,7 +206,7 @@ class ChainEkf {
       P_(dof_ + k, dof_ + k) = sq(params_.sigma0_rate_rad_s);
       P_(2 * dof_ + k, 2 * dof_ + k) = params_.order == 2 ? sq(params_.sigma0_acc_rad_s2) : S(0);
     }
-    for (int k = 3 * dof_; k < dim_; ++k)
+    for (int k = 3 * dof_; k < 3 * dof_ + 3 * spec_.n_imus; ++k)
       P_(k, k) = params_.estimate_gyro_bias ? sq(params_.sigma0_gyro_bias_rad_s) : S(0);
     for (int j = 0; j < kMaxJoints; ++j) ball_step_[j].setIdentity();
     for (int i = 0; i < kMaxImus; ++i) {
@@ -274,7 +283,8 @@ class ChainEkf {
         }
       }
     if (params_.estimate_gyro_bias)
-      for (int k = 3 * dof_; k < dim_; ++k) P_(k, k) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
+      for (int k = 3 * dof_; k < 3 * dof_ + 3 * spec_.n_imus; ++k) P_(k, k) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
+    if (fieldStates()) growFieldVariance(dt_s);
     clampLimits();
   }
 
@@ -373,7 +383,8 @@ class ChainEkf {
         }
       }
       accel_offset_[i] = rest_accel_[i] / S(n) - h.template tail<3>();
-      if (rest_mag_n_[i] > 0) captureMagReference(ref, i, rest_mag_[i] / S(rest_mag_n_[i]));
+      if (rest_mag_n_[i] > 0)
+        captureMagReference(ref, i, rest_mag_[i] / S(rest_mag_n_[i]), sq(params_.mag_noise_uT) / S(rest_mag_n_[i]));
     }
   }
   const Vec3<S>& accelOffset(int imu) const { return accel_offset_[imu]; }
@@ -435,6 +446,8 @@ class ChainEkf {
  private:
   static S sq(S v) { return v * v; }
   int biasIndex(int i) const { return 3 * dof_ + 3 * i; }
+  int fieldIndex(int i) const { return 3 * dof_ + 3 * spec_.n_imus + 3 * i; }
+  bool fieldStates() const { return params_.mag_field_state; }
 
   static Eigen::Quaternion<S> quatExp(const Vec3<S>& v) {
     const S a = v.norm();
@@ -539,7 +552,10 @@ class ChainEkf {
     V3<DU> g, a;
     imuReading<DU>(m, spec_.imus[i], g, a, dyn_scale);
     V3<DU> f{DU(S(0)), DU(S(0)), DU(S(0))};
-    if (mag_ref_ok_[i]) f = mulT(m.R, lift<DU>(mag_ref_w_[i]));  // R_c^T m_W
+    if (mag_ref_ok_[i]) {
+      const Vec3<S> m_w = fieldStates() ? Vec3<S>(x_.template segment<3>(fieldIndex(i))) : mag_ref_w_[i];
+      f = mulT(m.R, lift<DU>(m_w));  // R_c^T m_W
+    }
     const DU* out[9] = {&g.x, &g.y, &g.z, &a.x, &a.y, &a.z, &f.x, &f.y, &f.z};
     for (int r = 0; r < 9; ++r) {
       L.v[r] = out[r]->v;
@@ -622,6 +638,38 @@ class ChainEkf {
     resetBalls();
   }
 
+  // Field states: each mount's speed relative to the reference (joint rates only, the reference
+  // held still) times dt, times the variance per metre; plus the slow drift.
+  void growFieldVariance(S dt_s) {
+    ReferenceMotion<S> still;  // identity, nothing moving
+    for (int i = 0; i < spec_.n_imus; ++i) {
+      if (!mag_ref_ok_[i]) continue;
+      LinkMotion<S> m = referenceMotion<S>(still);
+      for (int p = 0; p < path_len_[i]; ++p) {
+        const int j = path_[i][p];
+        const JointSpec<S>& js = spec_.joints[j];
+        const int o = offset_[j];
+        JointCoords<S> c;
+        c.q = {S(0), S(0), S(0)};
+        c.qd = {S(0), S(0), S(0)};
+        c.qdd = {S(0), S(0), S(0)};
+        S* q[3] = {&c.q.x, &c.q.y, &c.q.z};
+        S* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
+        for (int k = 0; k < dofOf(js.type); ++k) {
+          *q[k] = js.type == JointType::kBall ? S(0) : x_(o + k);
+          *qd[k] = x_(dof_ + o + k);
+        }
+        const Mat3<S> hat = js.type == JointType::kBall ? ball_hat_[j].toRotationMatrix() : Mat3<S>::Identity();
+        m = childMotion<S>(m, js, hat, c);
+      }
+      const V3<S> r = mul(m.R, spec_.imus[i].pos_link_m);
+      const V3<S> v = m.vel_origin + cross(m.omega, r);
+      const S speed = std::sqrt(v.x * v.x + v.y * v.y + v.z * v.z);
+      const S add = params_.mag_field_var_per_m * speed * dt_s + sq(params_.mag_field_rw_uT_sqrt_s) * dt_s;
+      for (int k = 0; k < 3; ++k) P_(fieldIndex(i) + k, fieldIndex(i) + k) += add;
+    }
+  }
+
   // The mount's field in link axes: the mean of the pair when both chips are fresh, else chip A.
   bool magReading(const Sample& s, int i, Vec3<S>& z_link) const {
     const ImuSpec<S>& m = spec_.imus[i];
@@ -637,10 +685,19 @@ class ChainEkf {
     return true;
   }
 
-  void captureMagReference(const ReferenceMotion<S>& ref, int i, const Vec3<S>& z_link) {
+  void captureMagReference(const ReferenceMotion<S>& ref, int i, const Vec3<S>& z_link, S var_uT2 = S(0)) {
     const Mat3<S> R = linkRotation(ref, spec_.imus[i].link);
     mag_ref_w_[i] = R * z_link;
     mag_ref_ok_[i] = mag_ref_w_[i].norm() > S(1);
+    if (fieldStates()) {
+      const int f = fieldIndex(i);
+      x_.template segment<3>(f) = mag_ref_w_[i];
+      for (int k = 0; k < 3; ++k) {
+        P_.row(f + k).head(dim_).setZero();
+        P_.col(f + k).head(dim_).setZero();
+        P_(f + k, f + k) = var_uT2 + sq(params_.mag_model_sigma_uT);
+      }
+    }
     const S down = -mag_ref_w_[i].z() / mag_ref_w_[i].norm();  // cos of the angle to straight down
     mag_ref_dip_[i] = std::acos(std::min(S(1), std::max(S(-1), down)));
   }
@@ -661,25 +718,35 @@ class ChainEkf {
       return;  // with the rest phase, the reference is its mean
     }
     // disturbance gates: norm, and dip against the state's gravity direction in link axes
-    const S nref = mag_ref_w_[i].norm();
+    const Vec3<S> m_w = fieldStates() ? Vec3<S>(x_prior.template segment<3>(fieldIndex(i))) : mag_ref_w_[i];
+    const S nref = m_w.norm();
     const Mat3<S> R = linkRotation(ref, spec_.imus[i].link);
     const Vec3<S> down_link = R.transpose() * Vec3<S>(S(0), S(0), S(-1));
     const S dip = std::acos(std::min(S(1), std::max(S(-1), z.dot(down_link) / z.norm())));
-    if (std::fabs(z.norm() - nref) > params_.mag_norm_tol * nref || std::fabs(dip - mag_ref_dip_[i]) > params_.mag_dip_tol_rad) {
+    const S ref_dip = fieldStates() ? std::acos(std::min(S(1), std::max(S(-1), -m_w.z() / nref))) : mag_ref_dip_[i];
+    if (std::fabs(z.norm() - nref) > params_.mag_norm_tol * nref || std::fabs(dip - ref_dip) > params_.mag_dip_tol_rad) {
       ++counters_.mag_disturbed;
       return;
     }
     const S var = sq(params_.mag_noise_uT) * (mag_pair_[i] ? S(0.5) : S(1)) + sq(params_.mag_model_sigma_uT);
-    int hidx[kK];
-    S hval[kK];
+    int hidx[kK + 3];
+    S hval[kK + 3];
     for (int r = 6; r < 9; ++r) {
       S hx = S(0);
+      int nz = 0;
       for (int a = 0; a < L.n; ++a) {
-        hidx[a] = L.idx[a];
-        hval[a] = L.d[r][a];
+        hidx[nz] = L.idx[a];
+        hval[nz++] = L.d[r][a];
         hx += L.d[r][a] * (x_(L.idx[a]) - x_prior(L.idx[a]));
       }
-      if (scalarUpdate(hidx, hval, L.n, z(r - 6) - L.v[r] - hx, var, params_.gate_sigma)) ++counters_.mag_rows;
+      if (fieldStates())  // d(R_c^T m_W)/d m_W = R_c^T: row r - 6 of it
+        for (int k = 0; k < 3; ++k) {
+          const int f = fieldIndex(i) + k;
+          hidx[nz] = f;
+          hval[nz++] = R(k, r - 6);
+          hx += R(k, r - 6) * (x_(f) - x_prior(f));
+        }
+      if (scalarUpdate(hidx, hval, nz, z(r - 6) - L.v[r] - hx, var, params_.gate_sigma)) ++counters_.mag_rows;
     }
   }
 

@@ -164,12 +164,18 @@ template <typename T>
 struct LinkMotion {
   M3<T> R;
   V3<T> pos, omega, alpha, accel_origin;  // pos: the origin (proximal joint), m
+  V3<T> vel_origin{T(0), T(0), T(0)};      // velocity of the origin (zero for the reference)
 };
 
 template <typename T, typename S>
 inline LinkMotion<T> referenceMotion(const ReferenceMotion<S>& ref) {
-  return {lift<T>(ref.R_world_ref), lift<T>(ref.pos_m), lift<T>(ref.omega_rad_s), lift<T>(ref.alpha_rad_s2),
-          lift<T>(ref.accel_m_s2)};
+  LinkMotion<T> m;
+  m.R = lift<T>(ref.R_world_ref);
+  m.pos = lift<T>(ref.pos_m);
+  m.omega = lift<T>(ref.omega_rad_s);
+  m.alpha = lift<T>(ref.alpha_rad_s2);
+  m.accel_origin = lift<T>(ref.accel_m_s2);
+  return m;
 }
 
 // The child's motion from its parent's through joint js (ball_hat: the ball's Phi_hat).
@@ -179,6 +185,7 @@ inline LinkMotion<T> childMotion(const LinkMotion<T>& p, const JointSpec<S>& js,
   const V3<T> r = mul(p.R, js.pos_parent_m);
   LinkMotion<T> o;
   o.pos = p.pos + r;
+  o.vel_origin = p.vel_origin + cross(p.omega, r);
   o.accel_origin = p.accel_origin + cross(p.alpha, r) + cross(p.omega, cross(p.omega, r));
   const M3<T> RJ = mul(p.R, js.R_parent_joint);
   M3<T> phi;
