@@ -144,6 +144,51 @@ TEST_CASE("chain3d Jacobians: forward-mode derivatives match central differences
   }
 }
 
+TEST_CASE("chain3d field-state magnetometer rows: Jacobian over the pose and the field states") {
+  // GIVEN field states on (the field at each mount in world axes)  WHEN the field rows are
+  // differentiated  THEN the columns of the joints on the path and of the mount's own field
+  // state match central differences, and the field state is what the rows read
+  Ekf ekf;
+  Params3d<double> p;
+  p.mag_field_state = true;
+  REQUIRE(ekf.setup(armSpec(), p) == SetupError::kOk);
+  std::mt19937 rng(9);
+  std::uniform_real_distribution<double> u(-1.0, 1.0);
+  Ekf::StateVec x = Ekf::StateVec::Zero();
+  for (int k = 3; k < 3 * ekf.dof(); ++k) x(k) = u(rng);
+  for (int i = 0; i < 3; ++i) {
+    ekf.setMagReference(i, Eigen::Vector3d(18.0, -7.0, -43.0));
+    x.segment<3>(3 * ekf.dof() + 3 * 3 + 3 * i) = Eigen::Vector3d(15.0 + i, -9.0, -40.0 - 2 * i);
+  }
+  const Eigen::Quaterniond ball = Eigen::Quaterniond(0.9, -0.2, 0.3, 0.1).normalized();
+  ekf.setMean(x);
+  ekf.setBall(0, ball);
+  const auto ref = movingReference();
+  for (int i = 0; i < 3; ++i) {
+    Eigen::Vector3d h;
+    Eigen::Matrix<double, 3, Ekf::kMaxDim> H;
+    ekf.predictField(ref, i, h, H);
+    constexpr int n = Ekf::kMaxDim;
+    auto f = [&](const Eigen::Matrix<double, n, 1>& xx) {
+      Ekf e = ekf;
+      Ekf::StateVec xm = xx;
+      const Eigen::Vector3d delta = xm.segment<3>(0);
+      xm.segment<3>(0).setZero();
+      e.setMean(xm);
+      e.setBall(0, ball * quatExpD(delta));
+      Eigen::Vector3d hh;
+      Eigen::Matrix<double, 3, Ekf::kMaxDim> HH;
+      e.predictField(ref, i, hh, HH);
+      return hh;
+    };
+    const Eigen::Matrix<double, 3, n> num = linkfuse::test::centralDiff<3, n>(f, x, 1e-6);
+    INFO("imu " << i << " rel err " << linkfuse::test::relMaxError(H, num));
+    CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
+    CHECK(H.block<3, 3>(0, 3 * ekf.dof() + 9 + 3 * i).norm() > 1.0);  // the field columns are there
+    CHECK(std::fabs(h.norm() - x.segment<3>(3 * ekf.dof() + 9 + 3 * i).norm()) < 1e-9);
+  }
+}
+
 TEST_CASE("chain3d kinematics match a brute-force forward-kinematics reference differentiated in time") {
   // GIVEN joint trajectories (the ball a product of two time-varying rotations) on a reference
   // that turns and accelerates  WHEN the chain kinematics get the coordinates and their rates

@@ -424,7 +424,8 @@ class ChainEkf {
       H(r, biasIndex(i) + r) = S(1);
     }
   }
-  // The field rows (link axes) and their Jacobian, at the current state (tests).
+  // The field rows (link axes) and their Jacobian, at the current state (tests): the same
+  // columns magRows() uses, the field states' (R_c^T) included.
   void predictField(const ReferenceMotion<S>& ref, int i, Vec3<S>& h, Mat<S, 3, kMaxDim>& H) const {
     ImuLin L;
     evalImu(ref, i, S(1), L);
@@ -433,6 +434,7 @@ class ChainEkf {
       h(r) = L.v[6 + r];
       for (int a = 0; a < L.n; ++a) H(r, L.idx[a]) = L.d[6 + r][a];
     }
+    if (fieldStates()) H.template block<3, 3>(0, fieldIndex(i)) = linkRotation(ref, spec_.imus[i].link).transpose();
   }
   void setMagReference(int i, const Vec3<S>& m_world_uT) {
     mag_ref_w_[i] = m_world_uT;
