@@ -94,8 +94,8 @@ def test_simulated_truth_reads_gravity_at_rest_and_matches_rotations(arm_truth):
     assert np.allclose(np.linalg.norm(tr.accel[rest], axis=-1), 9.80665, atol=1e-6)
     assert np.abs(tr.gyro[rest]).max() < 1e-9
     # the truth's link rotations are the pose product of the joint rotations
-    R, p = c.forward(tr.R_links[-1, 0], tr.p_links[-1, 0], list(tr.phis[-1]))
-    assert np.allclose(np.stack(R), tr.R_links[-1]) and np.allclose(np.stack(p), tr.p_links[-1])
+    R, p = c.forward(tr.R_links[-1:, 0], tr.p_links[-1:, 0], tr.phis[-1:])
+    assert np.allclose(R[0], tr.R_links[-1]) and np.allclose(p[0], tr.p_links[-1])
 
 
 def test_chain_filter_tracks_perfect_sensors_exactly(arm_truth):

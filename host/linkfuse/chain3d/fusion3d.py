@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import _core
-from .rigfile import Chain
+from .rigfile import Chain, quat_to_matrix
 from .sim import ChainRecording, _log
 
 
@@ -92,12 +92,8 @@ def run_vqf(rec: ChainRecording, chain: Chain, tuning: dict | None = None, mag: 
             out = v.updateBatch(np.ascontiguousarray(rec.gyro[:, i]), np.ascontiguousarray(rec.accel[:, i]))
             q = out["quat6D"]
         seconds += time.perf_counter() - t0
-        w, x, y, z = q.T
-        Rv = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                       np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                       np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], axis=1)
-        R_sensor_world = Rv @ imu.R_link_sensor.T                     # VQF frame <- link axes
-        # alignment A (world <- VQF frame) from the rest phase's mean: A = R_true R_est^T
+        R_sensor_world = quat_to_matrix(q) @ imu.R_link_sensor.T  # VQF frame <- link axes
+        # alignment A (world <- VQF frame) from the last rest sample: A = R_true R_est^T
         k = np.flatnonzero(rest)[-1]
         A = tr.R_links[k, link] @ R_sensor_world[k].T
         R_link[:, link] = A[None] @ R_sensor_world
@@ -114,24 +110,6 @@ def joint_error_deg(est: ChainEstimate, rec: ChainRecording, t_from: float | Non
     d = np.swapaxes(est.phis[sel], -1, -2) @ tr.phis[sel]
     ang = np.linalg.norm(_log(d), axis=-1)
     return np.degrees(np.sqrt(np.mean(ang ** 2, axis=0)))
-
-
-def coordinate_error_deg(est: ChainEstimate, rec: ChainRecording, chain: Chain) -> dict[str, float]:
-    """RMSE of each hinge/two-axis angle (name[k]) and each ball joint's rotation angle."""
-    tr = rec.truth
-    sel = tr.t_s >= tr.rest_s
-    out = {}
-    jerr = joint_error_deg(est, rec)
-    for j, s in enumerate(chain.segments):
-        if s.joint == "ball":
-            out[f"{s.name}"] = float(jerr[j])
-            continue
-        for k in range(s.dof):
-            # the estimated angle from the estimated rotation (hinge: about axis1; two-axis: the
-            # decomposition Exp(a1 q1) Exp(a2 q2)); the truth from its coordinates
-            q_est = _angles_of(s, est.phis[sel, j])
-            out[f"{s.name}[{k}]"] = float(np.degrees(np.sqrt(np.mean((q_est[:, k] - tr.coords[j][sel, k]) ** 2))))
-    return out
 
 
 def _angles_of(seg, R: np.ndarray) -> np.ndarray:
@@ -159,26 +137,14 @@ def segment_error_deg(est: ChainEstimate, rec: ChainRecording, chain: Chain) -> 
     system), per segment."""
     tr = rec.truth
     sel = tr.t_s >= tr.rest_s
-    R_est, _ = _forward_all(chain, tr.R_links[sel, 0], tr.p_links[sel, 0], est.phis[sel])
+    R_est, _ = chain.forward(tr.R_links[sel, 0], tr.p_links[sel, 0], est.phis[sel])
     d = np.swapaxes(R_est[:, 1:], -1, -2) @ tr.R_links[sel, 1:]
     return np.degrees(np.sqrt(np.mean(np.linalg.norm(_log(d), axis=-1) ** 2, axis=0)))
 
 
-def _forward_all(chain: Chain, R_ref, p_ref, phis):
-    T = len(R_ref)
-    L = len(chain.segments) + 1
-    R = np.zeros((T, L, 3, 3))
-    p = np.zeros((T, L, 3))
-    R[:, 0], p[:, 0] = R_ref, p_ref
-    for j, s in enumerate(chain.segments):
-        p[:, j + 1] = p[:, s.parent] + np.einsum("tij,j->ti", R[:, s.parent], s.pos_parent_m)
-        R[:, j + 1] = R[:, s.parent] @ s.R_parent_joint @ phis[:, j]
-    return R, p
-
-
 def marker_positions(chain: Chain, R_ref, p_ref, phis) -> dict[str, np.ndarray]:
     """World positions (T, 3) of every segment marker for joint rotations phis (T, J, 3, 3)."""
-    R, p = _forward_all(chain, R_ref, p_ref, phis)
+    R, p = chain.forward(R_ref, p_ref, phis)
     out = {}
     for name, v in chain.reference_markers.items():
         out[name] = p[:, 0] + np.einsum("tij,j->ti", R[:, 0], v)

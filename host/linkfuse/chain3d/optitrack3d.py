@@ -16,9 +16,9 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from ..analysis.optitrack import MotiveTake
-from .fusion3d import ChainEstimate, _forward_all
+from .fusion3d import ChainEstimate
 from .rigfile import Chain, quat_to_matrix
-from .sim import ChainTruth, _log
+from .sim import ChainTruth, _exp, _log
 
 # Motive axes -> world axes
 A_WORLD_MOTIVE = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
@@ -32,7 +32,7 @@ def body_pose_world(take: MotiveTake, name: str):
     q = b.quat_xyzw
     R = np.full((len(q), 3, 3), np.nan)
     ok = ~np.isnan(q).any(axis=1)
-    R[ok] = np.stack([quat_to_matrix([w, x, y, z]) for x, y, z, w in q[ok]])
+    R[ok] = quat_to_matrix(q[ok][:, [3, 0, 1, 2]])  # Motive's x, y, z, w
     R = A_WORLD_MOTIVE[None] @ R @ A_WORLD_MOTIVE.T[None]
     p = b.pos_m @ A_WORLD_MOTIVE.T
     return R, p
@@ -72,21 +72,12 @@ def reference_from_take(take: MotiveTake, name: str, t_imu_s: np.ndarray, clock_
     k = np.clip(np.searchsorted(t_fr, t) - 1, 0, len(t_fr) - 2)
     u = (t - t_fr[k]) / dt
     step = _log(R[k + 1] @ np.swapaxes(R[k], -1, -2))  # world-frame step k -> k+1
-    Ri = np.stack([_exp1(step[j] * u[j]) @ R[k[j]] for j in range(len(t))])
+    Ri = _exp(step * u[:, None]) @ R[k]
 
     def lin(x):
         return x[k] + (x[k + 1] - x[k]) * u[:, None]
 
     return ReferenceTrack(t_imu_s, Ri, lin(p), lin(w_fr), lin(al_fr), lin(a_fr))
-
-
-def _exp1(v):
-    a = np.linalg.norm(v)
-    if a < 1e-12:
-        return np.eye(3)
-    k = v / a
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
 
 
 @dataclass
@@ -107,7 +98,7 @@ def compare_take(est: ChainEstimate, chain: Chain, take: MotiveTake, bodies: dic
     F = len(take.t_s)
     t_fr = clock_offset_s + np.arange(F) * dt
     sel = (t_fr > rest_s) & (t_fr <= est.t_s[-1])
-    R_est, p_est = _forward_all(chain, ref.R, ref.pos, est.phis)  # at IMU times
+    R_est, p_est = chain.forward(ref.R, ref.pos, est.phis)  # at IMU times
     # the IMU sample nearest each frame (1 kHz against 120-360 Hz: within 0.5 ms)
     idx = np.clip(np.round(np.interp(t_fr, est.t_s, np.arange(len(est.t_s)))).astype(int), 0, len(est.t_s) - 1)
     rest_fr = np.flatnonzero((t_fr < rest_s) & (t_fr >= est.t_s[0]))
@@ -115,7 +106,7 @@ def compare_take(est: ChainEstimate, chain: Chain, take: MotiveTake, bodies: dic
         raise ValueError("the take has no frame in the rest before motion (check clock_offset_s and rest_s)")
     k0 = rest_fr[len(rest_fr) // 2]
     phi0 = np.stack([s.rotation(s.q0) for s in chain.segments])[None]
-    R0, p0 = _forward_all(chain, ref.R[idx[k0]][None], ref.pos[idx[k0]][None], phi0)
+    R0, p0 = chain.forward(ref.R[idx[k0]][None], ref.pos[idx[k0]][None], phi0)
     names = chain.link_names
     ori, pos = {}, {}
     for link, body in bodies.items():

@@ -39,10 +39,12 @@ def rot_xyz_deg(angles_deg) -> np.ndarray:
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4) in w, x, y, z order."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    return np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                     np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                     np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
 
 
 def axis_angle(axis, angle_rad) -> np.ndarray:
@@ -123,14 +125,19 @@ class Chain:
             best = max(best, d)
         return best
 
-    def forward(self, R_ref: np.ndarray, p_ref: np.ndarray, phis: list[np.ndarray]):
-        """World rotation and origin of every link (reference first) for joint rotations Phi
-        (brute force: the pose product along the tree)."""
-        R = [np.asarray(R_ref, dtype=float)]
-        p = [np.asarray(p_ref, dtype=float)]
-        for s, phi in zip(self.segments, phis):
-            p.append(p[s.parent] + R[s.parent] @ s.pos_parent_m)
-            R.append(R[s.parent] @ s.R_parent_joint @ phi)
+    def forward(self, R_ref: np.ndarray, p_ref: np.ndarray, phis: np.ndarray):
+        """World rotations (T, L, 3, 3) and origins (T, L, 3) of every link, reference first, for
+        the reference's pose (T, 3, 3), (T, 3) and joint rotations Phi (T, J, 3, 3): the pose
+        product along the tree (brute force; the simulator's truth and the comparisons use it,
+        the C++ filter has its own recursion)."""
+        R_ref, p_ref, phis = np.asarray(R_ref, float), np.asarray(p_ref, float), np.asarray(phis, float)
+        T, L = len(R_ref), len(self.segments) + 1
+        R = np.zeros((T, L, 3, 3))
+        p = np.zeros((T, L, 3))
+        R[:, 0], p[:, 0] = R_ref, p_ref
+        for j, s in enumerate(self.segments):
+            p[:, j + 1] = p[:, s.parent] + np.einsum("tij,j->ti", R[:, s.parent], s.pos_parent_m)
+            R[:, j + 1] = R[:, s.parent] @ s.R_parent_joint @ phis[:, j]
         return R, p
 
     def to_core(self) -> dict:

@@ -110,17 +110,10 @@ class ChainRecording:
 
 
 def _poses(chain: Chain, motion: Motion, t: np.ndarray):
-    phis = motion.phis(t)
+    phis = np.stack(motion.phis(t), axis=1)
     R_ref, p_ref = motion.ref_pose(t)
-    T = len(t)
-    L = len(chain.segments) + 1
-    R = np.zeros((T, L, 3, 3))
-    p = np.zeros((T, L, 3))
-    R[:, 0], p[:, 0] = R_ref, p_ref
-    for j, s in enumerate(chain.segments):
-        p[:, j + 1] = p[:, s.parent] + np.einsum("tij,j->ti", R[:, s.parent], s.pos_parent_m)
-        R[:, j + 1] = R[:, s.parent] @ s.R_parent_joint @ phis[j]
-    return R, p, np.stack(phis, axis=1)
+    R, p = chain.forward(R_ref, p_ref, phis)
+    return R, p, phis
 
 
 def truth_of(chain: Chain, motion: Motion, rate_hz: float = 1000.0, h: float = 1e-4, oversample: int = 8) -> ChainTruth:

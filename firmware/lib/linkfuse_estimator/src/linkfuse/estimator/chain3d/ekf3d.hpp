@@ -193,19 +193,7 @@ class ChainEkf {
   void reset() {
     x_.setZero();
     P_.setZero();
-    for (int j = 0; j < spec_.n_joints; ++j) {
-      const JointSpec<S>& js = spec_.joints[j];
-      if (js.type == JointType::kBall) {
-        ball_hat_[j] = Eigen::Quaternion<S>(js.q0[0], js.q0[1], js.q0[2], js.q0[3]).normalized();
-      } else {
-        for (int k = 0; k < dofOf(js.type); ++k) x_(offset_[j] + k) = js.q0[k];
-      }
-    }
-    for (int k = 0; k < dof_; ++k) {
-      P_(k, k) = sq(params_.sigma0_q_rad);
-      P_(dof_ + k, dof_ + k) = sq(params_.sigma0_rate_rad_s);
-      P_(2 * dof_ + k, 2 * dof_ + k) = params_.order == 2 ? sq(params_.sigma0_acc_rad_s2) : S(0);
-    }
+    setInitialPose();
     for (int k = 3 * dof_; k < 3 * dof_ + 3 * spec_.n_imus; ++k)
       P_(k, k) = params_.estimate_gyro_bias ? sq(params_.sigma0_gyro_bias_rad_s) : S(0);
     for (int j = 0; j < kMaxJoints; ++j) ball_step_[j].setIdentity();
@@ -295,6 +283,28 @@ class ChainEkf {
     if (params_.quasi_static) zeroRateUpdates(ref);
   }
 
+  // The joints at q0 (ball quaternions too), rates and accelerations zero, their covariance the
+  // prior and uncorrelated with the rest of the state.
+  void setInitialPose() {
+    for (int k = 0; k < 3 * dof_; ++k) {
+      P_.row(k).head(dim_).setZero();
+      P_.col(k).head(dim_).setZero();
+      x_(k) = S(0);
+    }
+    for (int j = 0; j < spec_.n_joints; ++j) {
+      const JointSpec<S>& js = spec_.joints[j];
+      if (js.type == JointType::kBall)
+        ball_hat_[j] = Eigen::Quaternion<S>(js.q0[0], js.q0[1], js.q0[2], js.q0[3]).normalized();
+      else
+        for (int k = 0; k < dofOf(js.type); ++k) x_(offset_[j] + k) = js.q0[k];
+    }
+    for (int k = 0; k < dof_; ++k) {
+      P_(k, k) = sq(params_.sigma0_q_rad);
+      P_(dof_ + k, dof_ + k) = sq(params_.sigma0_rate_rad_s);
+      P_(2 * dof_ + k, 2 * dof_ + k) = params_.order == 2 ? sq(params_.sigma0_acc_rad_s2) : S(0);
+    }
+  }
+
   // Accumulates rest readings; at the first motion applies them (see Params3d::rest_zeroing).
   // Readings go into blocks of kRestBlock samples, and a block counts only once the next one is
   // at rest too: a motion that starts smoothly reads below the threshold for a while, and those
@@ -350,22 +360,7 @@ class ChainEkf {
     still.accel_m_s2.setZero();
     // the pose is the known initial one (q0), nothing moves: what the gyros integrated while the
     // biases were unknown is dropped, as in the planar filter
-    for (int j = 0; j < spec_.n_joints; ++j) {
-      const JointSpec<S>& js = spec_.joints[j];
-      if (js.type == JointType::kBall)
-        ball_hat_[j] = Eigen::Quaternion<S>(js.q0[0], js.q0[1], js.q0[2], js.q0[3]).normalized();
-      for (int k = 0; k < dofOf(js.type); ++k) x_(offset_[j] + k) = js.type == JointType::kBall ? S(0) : js.q0[k];
-    }
-    for (int k = 0; k < 3 * dof_; ++k) {
-      P_.row(k).head(dim_).setZero();
-      P_.col(k).head(dim_).setZero();
-      x_(k) = k < dof_ ? x_(k) : S(0);
-    }
-    for (int k = 0; k < dof_; ++k) {
-      P_(k, k) = sq(params_.sigma0_q_rad);
-      P_(dof_ + k, dof_ + k) = sq(params_.sigma0_rate_rad_s);
-      P_(2 * dof_ + k, 2 * dof_ + k) = params_.order == 2 ? sq(params_.sigma0_acc_rad_s2) : S(0);
-    }
+    setInitialPose();
     for (int i = 0; i < spec_.n_imus; ++i) {
       Vec<S, 6> h;
       Mat<S, 6, kMaxDim> H;
