@@ -181,6 +181,24 @@ class ChainEkf {
       int k = len;
       for (int l = link; l != 0; l = spec.joints[l - 1].parent) path_[i][--k] = l - 1;
     }
+    // branches: each IMU joins the IMU with the longest path through its link (itself at least)
+    n_branches_ = 0;
+    for (int i = 0; i < spec.n_imus; ++i) {
+      int best = i;
+      for (int k = 0; k < spec.n_imus; ++k) {
+        bool on = false;
+        for (int p = 0; p < path_len_[k]; ++p) on = on || path_[k][p] == spec.imus[i].link - 1;
+        if (on && path_len_[k] > path_len_[best]) best = k;
+      }
+      int b = -1;
+      for (int q = 0; q < n_branches_; ++q)
+        if (branch_leaf_[q] == best) b = q;
+      if (b < 0) {
+        b = n_branches_++;
+        branch_leaf_[b] = best;
+      }
+      branch_of_[i] = b;
+    }
     spec_ = spec;
     params_ = params;
     dof_ = off;
@@ -279,7 +297,7 @@ class ChainEkf {
   void update(const Sample& s, const ReferenceMotion<S>& ref) {
     if (params_.rest_zeroing && !counters_.rest_done) restStep(s, ref);
     for (int i = 0; i < spec_.n_imus; ++i) qs_weight_[i] = zaru_weight_[i] = S(0);
-    for (int i = 0; i < spec_.n_imus; ++i) updateImu(s, ref, i);
+    for (int b = 0; b < n_branches_; ++b) updateBranch(s, ref, b);
     if (params_.quasi_static) zeroRateUpdates(ref);
   }
 
@@ -515,19 +533,31 @@ class ChainEkf {
     int n = 0;
   };
   static constexpr int kKSmall = 3 * ((kMaxPathDof + 1) / 2);
-  void evalImu(const ReferenceMotion<S>& ref, int i, S dyn_scale, ImuLin& L) const {
-    if (path_coords_[i] <= kKSmall)
-      evalImuT<kKSmall>(ref, i, dyn_scale, L);
+  // One branch (the path to its deepest IMU) evaluated once for every IMU on it: the IMUs on a
+  // limb share the joints near the reference, and the forward-mode work is per joint.
+  // dyn[i]: the accelerometer model's motion share per IMU (quasi-static mode).
+  void evalBranch(const ReferenceMotion<S>& ref, int b, const S* dyn, ImuLin* L) const {
+    if (path_coords_[branch_leaf_[b]] <= kKSmall)
+      evalBranchT<kKSmall>(ref, b, dyn, L);
     else
-      evalImuT<kK>(ref, i, dyn_scale, L);
+      evalBranchT<kK>(ref, b, dyn, L);
+  }
+  void evalImu(const ReferenceMotion<S>& ref, int i, S dyn_scale, ImuLin& L) const {
+    S dyn[kMaxImus];
+    for (int k = 0; k < kMaxImus; ++k) dyn[k] = dyn_scale;
+    ImuLin all[kMaxImus];
+    evalBranch(ref, branch_of_[i], dyn, all);
+    L = all[i];
   }
   template <int KU>
-  void evalImuT(const ReferenceMotion<S>& ref, int i, S dyn_scale, ImuLin& L) const {
+  void evalBranchT(const ReferenceMotion<S>& ref, int b, const S* dyn, ImuLin* L) const {
     using DU = Dual<S, KU>;
+    const int leaf = branch_leaf_[b];
     int n_act = 0;
+    int idx[kK];
     LinkMotion<DU> m = referenceMotion<DU>(ref);
-    for (int p = 0; p < path_len_[i]; ++p) {
-      const int j = path_[i][p];
+    for (int p = 0; p < path_len_[leaf]; ++p) {
+      const int j = path_[leaf][p];
       const JointSpec<S>& js = spec_.joints[j];
       const int d = dofOf(js.type), o = offset_[j];
       JointCoords<DU> c;
@@ -536,29 +566,35 @@ class ChainEkf {
       DU* qdd[3] = {&c.qdd.x, &c.qdd.y, &c.qdd.z};
       for (int k = 0; k < 3; ++k) *q[k] = *qd[k] = *qdd[k] = DU(S(0));
       for (int k = 0; k < d; ++k) {
-        L.idx[n_act] = o + k;
+        idx[n_act] = o + k;
         *q[k] = DU::variable(x_(o + k), n_act++);
-        L.idx[n_act] = dof_ + o + k;
+        idx[n_act] = dof_ + o + k;
         *qd[k] = DU::variable(x_(dof_ + o + k), n_act++);
-        L.idx[n_act] = 2 * dof_ + o + k;
+        idx[n_act] = 2 * dof_ + o + k;
         *qdd[k] = DU::variable(x_(2 * dof_ + o + k), n_act++);
       }
       const Mat3<S> hat = js.type == JointType::kBall ? ball_hat_[j].toRotationMatrix() : Mat3<S>::Identity();
       m = childMotion<DU>(m, js, hat, c);
+      // every IMU of this branch on link j + 1 reads it here (its derivatives: the prefix)
+      for (int i = 0; i < spec_.n_imus; ++i) {
+        if (branch_of_[i] != b || spec_.imus[i].link != j + 1) continue;
+        V3<DU> g, a;
+        imuReading<DU>(m, spec_.imus[i], g, a, dyn[i]);
+        V3<DU> f{DU(S(0)), DU(S(0)), DU(S(0))};
+        if (mag_ref_ok_[i]) {
+          const Vec3<S> m_w = fieldStates() ? Vec3<S>(x_.template segment<3>(fieldIndex(i))) : mag_ref_w_[i];
+          f = mulT(m.R, lift<DU>(m_w));  // R_c^T m_W
+        }
+        const DU* out[9] = {&g.x, &g.y, &g.z, &a.x, &a.y, &a.z, &f.x, &f.y, &f.z};
+        ImuLin& Li = L[i];
+        for (int r = 0; r < 9; ++r) {
+          Li.v[r] = out[r]->v;
+          for (int k = 0; k < n_act; ++k) Li.d[r][k] = out[r]->d[k];
+        }
+        for (int k = 0; k < n_act; ++k) Li.idx[k] = idx[k];
+        Li.n = n_act;
+      }
     }
-    V3<DU> g, a;
-    imuReading<DU>(m, spec_.imus[i], g, a, dyn_scale);
-    V3<DU> f{DU(S(0)), DU(S(0)), DU(S(0))};
-    if (mag_ref_ok_[i]) {
-      const Vec3<S> m_w = fieldStates() ? Vec3<S>(x_.template segment<3>(fieldIndex(i))) : mag_ref_w_[i];
-      f = mulT(m.R, lift<DU>(m_w));  // R_c^T m_W
-    }
-    const DU* out[9] = {&g.x, &g.y, &g.z, &a.x, &a.y, &a.z, &f.x, &f.y, &f.z};
-    for (int r = 0; r < 9; ++r) {
-      L.v[r] = out[r]->v;
-      for (int k = 0; k < n_act; ++k) L.d[r][k] = out[r]->d[k];
-    }
-    L.n = n_act;
   }
 
   S referenceQuasiStatic(const ReferenceMotion<S>& ref) const {
@@ -571,10 +607,12 @@ class ChainEkf {
     return v * v * (S(3) - S(2) * v);
   }
 
-  void updateImu(const Sample& s, const ReferenceMotion<S>& ref, int i) {
-    const bool g_ok = usable((s.fresh[i] & 1) != 0, s.gyro_rad_s[i], params_.gyro_range_rad_s);
+  // Per IMU: usable inputs, the quasi-static weight; false if it has no inertial row this tick.
+  bool prepareImu(const Sample& s, const ReferenceMotion<S>& ref, int i, bool& g_ok, bool& use_accel) {
+    g_ok = usable((s.fresh[i] & 1) != 0, s.gyro_rad_s[i], params_.gyro_range_rad_s);
     const bool a_ok = usable((s.fresh[i] & 2) != 0, s.accel_m_s2[i], params_.accel_range_m_s2);
-    if (!g_ok && !a_ok) return;
+    use_accel = false;
+    if (!g_ok && !a_ok) return false;
     S w = S(0);
     if (params_.quasi_static && g_ok && a_ok) {
       const Vec3<S> b = x_.template segment<3>(biasIndex(i));
@@ -591,18 +629,41 @@ class ChainEkf {
     // While the rest phase collects, the pose is the known initial one and the accelerometers'
     // offsets are not known yet: their rows would tilt the pose towards the offsets (which the
     // rest then could not see). The gyro rows and the zero-rate rows still run.
-    const bool use_accel = a_ok && !(params_.rest_zeroing && !counters_.rest_done);
-    if (!g_ok && !use_accel) {
-      // no inertial rows; a magnetometer reading alone still waits for the next tick
-      return;
+    use_accel = a_ok && !(params_.rest_zeroing && !counters_.rest_done);
+    return g_ok || use_accel;
+  }
+
+  // Every IMU of branch b: one linearisation at the state before the branch, rows in sequence
+  // (each residual corrected by what the earlier rows moved), one ball reset at the end.
+  void updateBranch(const Sample& s, const ReferenceMotion<S>& ref, int b) {
+    bool g_ok[kMaxImus], use_accel[kMaxImus], any = false;
+    S dyn[kMaxImus];
+    for (int i = 0; i < spec_.n_imus; ++i) {
+      g_ok[i] = use_accel[i] = false;
+      dyn[i] = S(1);
+      if (branch_of_[i] != b) continue;
+      if (prepareImu(s, ref, i, g_ok[i], use_accel[i])) any = true;
+      dyn[i] = S(1) - qs_weight_[i];
     }
-    ImuLin L;
-    evalImu(ref, i, S(1) - w, L);
+    if (!any) return;
+    ImuLin L[kMaxImus];
+    evalBranch(ref, b, dyn, L);
+    const StateVec x_prior = x_;
+    for (int i = 0; i < spec_.n_imus; ++i) {
+      if (branch_of_[i] != b || !(g_ok[i] || use_accel[i])) continue;
+      imuRows(s, i, L[i], x_prior, g_ok[i], use_accel[i]);
+      magRows(s, ref, i, L[i], x_prior);
+    }
+    mirrorP();
+    resetBalls();
+  }
+
+  void imuRows(const Sample& s, int i, const ImuLin& L, const StateVec& x_prior, bool g_ok, bool use_accel) {
     const int n_act = L.n;
     const int* idx = L.idx;
-    const StateVec x_prior = x_;
     const S gyro_n2 = g_ok ? s.gyro_rad_s[i].squaredNorm() : S(0);
-    const S accel_n2 = a_ok ? s.accel_m_s2[i].squaredNorm() : S(0);
+    const S accel_n2 = use_accel ? s.accel_m_s2[i].squaredNorm() : S(0);
+    const S w = qs_weight_[i];
     for (int r = 0; r < 6; ++r) {
       if ((r < 3 && !g_ok) || (r >= 3 && !use_accel)) continue;
       const S z = r < 3 ? s.gyro_rad_s[i](r) : s.accel_m_s2[i](r - 3) - accel_offset_[i](r - 3);
@@ -630,9 +691,6 @@ class ChainEkf {
                                 sq(params_.accel_rel_error) * accel_n2;
       scalarUpdate(hidx, hval, nz, z - pred - hx, var, params_.gate_sigma);
     }
-    magRows(s, ref, i, L, x_prior);
-    mirrorP();
-    resetBalls();
   }
 
   // Field states: each mount's speed relative to the reference (joint rates only, the reference
@@ -860,6 +918,8 @@ class ChainEkf {
   int path_[kMaxImus][kMaxJoints] = {};
   int path_len_[kMaxImus] = {};
   int path_coords_[kMaxImus] = {};
+  int branch_of_[kMaxImus] = {}, branch_leaf_[kMaxImus] = {};
+  int n_branches_ = 0;
   StateVec x_ = StateVec::Zero();
   Cov P_ = Cov::Zero();
   Eigen::Quaternion<S> ball_hat_[kMaxJoints];
