@@ -233,3 +233,13 @@ def test_field_state_magnetometers_do_not_follow_a_distorted_field_into_the_pose
     assert est_f.counters["mag_rows"] > 0
     assert e_field.max() < e_none.max() + 0.15
     assert e_field.max() < e_init.max()
+
+
+def test_arm_reach_holds_its_poses_still():
+    # the reach-and-hold scenario really pauses: the truth's rates are zero in every hold
+    c = rigfile.load(RIGS / "arm5.toml")
+    m = sim.arm_reach(c)
+    tr = sim.truth_of(c, m).sampled()
+    hold = (tr.t_s > 1.0 + 1.5 + 0.05) & (tr.t_s < 1.0 + 3.5 - 0.05)  # the first hold
+    assert np.abs(tr.gyro[hold]).max() < 1e-6
+    assert np.abs(tr.gyro).max() > 0.5

@@ -41,13 +41,15 @@ def _progress(msg: str) -> None:
 
 
 def scenarios():
-    """(title, chain, motion, field): the arm in both fields with magnetometers, the dummy's sled
-    pulse without (its field is not simulated)."""
+    """(title, chain, motion, field): the arm swinging in both fields with magnetometers, the arm
+    reaching slowly through poses it holds (the quasi-static case), the dummy's sled pulse without
+    magnetometers (its field is not simulated)."""
     root = REPO_ROOT
     arm = rigfile.load(root / "rigs" / "arm5.toml")
     dummy = rigfile.load(root / "rigs" / "dummy12.toml")
     return [("arm5 swing (21 s), uniform field", arm, sim.arm_swing(arm), "uniform"),
             ("arm5 swing (21 s), nonuniform field", arm, sim.arm_swing(arm), "nonuniform"),
+            ("arm5 reach and hold (22 s), uniform field", arm, sim.arm_reach(arm), "uniform"),
             ("dummy12 sled pulse (3 s), no magnetometers", dummy, sim.dummy_sled(dummy), "none")]
 
 

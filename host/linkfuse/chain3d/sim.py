@@ -302,6 +302,32 @@ def arm_swing(chain: Chain, duration_s: float = 21.0, rest_s: float = 1.0) -> Mo
     return _generic_motion(chain, "arm_swing", duration_s, rest_s, [shoulder, elbow], ref_pose)
 
 
+def arm_reach(chain: Chain, rest_s: float = 1.0, move_s: float = 1.5, hold_s: float = 2.0) -> Motion:
+    """Slow humanoid motion with pauses (the thesis's quasi-static case): the arm of rigs/arm5.toml
+    reaches through six poses, each move a minimum-jerk transition of move_s, each pose held for
+    hold_s (peak rates about 1 rad/s), the chest still; 1 + 6 x 3.5 s = 22 s."""
+    if [s.joint for s in chain.segments] != ["ball", "two_axis"]:
+        raise ValueError("arm_reach needs a ball joint then a two-axis joint (rigs/arm5.toml)")
+    shoulder_poses = np.array([[0.0, 0.0, 0.0], [0.2, -0.9, 0.1], [-0.4, -0.6, 0.3], [0.3, -1.2, -0.2],
+                               [0.0, -0.3, 0.4], [0.1, -0.8, 0.0], [0.0, 0.0, 0.0]])
+    elbow_poses = np.array([[0.0, 0.0], [-1.0, 0.3], [-0.4, -0.5], [-1.3, 0.6], [-0.2, 0.0], [-0.8, -0.3],
+                            [0.0, 0.0]])
+    step = move_s + hold_s
+
+    def blend(t, poses):
+        out = np.repeat(poses[:1], len(t), axis=0).astype(float)
+        for k in range(1, len(poses)):
+            u = _ramp(t, rest_s + (k - 1) * step, move_s)[:, None]
+            out = out + u * (poses[k] - poses[k - 1])[None]
+        return out
+
+    def ref_pose(t):
+        return np.repeat(np.eye(3)[None], len(t), axis=0), np.tile([0.0, 0.0, 1.3], (len(t), 1))
+
+    return _generic_motion(chain, "arm_reach", rest_s + (len(shoulder_poses) - 1) * step, rest_s,
+                           [lambda t: blend(t, shoulder_poses), lambda t: blend(t, elbow_poses)], ref_pose)
+
+
 def dummy_sled(chain: Chain, duration_s: float = 3.0, rest_s: float = 1.0, peak_g: float = 10.0,
                pulse_s: float = 0.1) -> Motion:
     if [s.joint for s in chain.segments] != ["ball", "ball", "ball", "hinge", "two_axis"]:
