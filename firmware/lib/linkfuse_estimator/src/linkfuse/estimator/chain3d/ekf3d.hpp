@@ -144,7 +144,6 @@ class ChainEkf {
   static constexpr int kMaxDim = 3 * kMaxDof + 6 * kMaxImus;
   static constexpr int kK = 3 * kMaxPathDof;  // differentiation directions per IMU
   using Spec = ChainSpec<kMaxJoints, kMaxImus, S>;
-  using D = Dual<S, kK>;
   using StateVec = Vec<S, kMaxDim>;
   using Cov = Mat<S, kMaxDim, kMaxDim>;
   using Sample = Sample3d<kMaxImus, S>;
@@ -549,6 +548,24 @@ class ChainEkf {
     evalBranch(ref, branch_of_[i], dyn, all);
     L = all[i];
   }
+  // Joint j's coordinates, rates and accelerations as T: var(state index) gives each, called in
+  // the order q, q', q'' per coordinate (the order of the derivative directions).
+  template <typename T, typename Var>
+  JointCoords<T> coordsOf(int j, Var var) const {
+    JointCoords<T> c;
+    T* q[3] = {&c.q.x, &c.q.y, &c.q.z};
+    T* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
+    T* qdd[3] = {&c.qdd.x, &c.qdd.y, &c.qdd.z};
+    for (int k = 0; k < 3; ++k) *q[k] = *qd[k] = *qdd[k] = T(S(0));
+    const int o = offset_[j];
+    for (int k = 0; k < dofOf(spec_.joints[j].type); ++k) {
+      *q[k] = var(o + k);
+      *qd[k] = var(dof_ + o + k);
+      *qdd[k] = var(2 * dof_ + o + k);
+    }
+    return c;
+  }
+
   template <int KU>
   void evalBranchT(const ReferenceMotion<S>& ref, int b, const S* dyn, ImuLin* L) const {
     using DU = Dual<S, KU>;
@@ -559,20 +576,10 @@ class ChainEkf {
     for (int p = 0; p < path_len_[leaf]; ++p) {
       const int j = path_[leaf][p];
       const JointSpec<S>& js = spec_.joints[j];
-      const int d = dofOf(js.type), o = offset_[j];
-      JointCoords<DU> c;
-      DU* q[3] = {&c.q.x, &c.q.y, &c.q.z};
-      DU* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
-      DU* qdd[3] = {&c.qdd.x, &c.qdd.y, &c.qdd.z};
-      for (int k = 0; k < 3; ++k) *q[k] = *qd[k] = *qdd[k] = DU(S(0));
-      for (int k = 0; k < d; ++k) {
-        idx[n_act] = o + k;
-        *q[k] = DU::variable(x_(o + k), n_act++);
-        idx[n_act] = dof_ + o + k;
-        *qd[k] = DU::variable(x_(dof_ + o + k), n_act++);
-        idx[n_act] = 2 * dof_ + o + k;
-        *qdd[k] = DU::variable(x_(2 * dof_ + o + k), n_act++);
-      }
+      const JointCoords<DU> c = coordsOf<DU>(j, [&](int k) {
+        idx[n_act] = k;
+        return DU::variable(x_(k), n_act++);
+      });
       const Mat3<S> hat = js.type == JointType::kBall ? ball_hat_[j].toRotationMatrix() : Mat3<S>::Identity();
       m = childMotion<DU>(m, js, hat, c);
       // every IMU of this branch on link j + 1 reads it here (its derivatives: the prefix)
@@ -703,17 +710,8 @@ class ChainEkf {
       for (int p = 0; p < path_len_[i]; ++p) {
         const int j = path_[i][p];
         const JointSpec<S>& js = spec_.joints[j];
-        const int o = offset_[j];
-        JointCoords<S> c;
-        c.q = {S(0), S(0), S(0)};
-        c.qd = {S(0), S(0), S(0)};
-        c.qdd = {S(0), S(0), S(0)};
-        S* q[3] = {&c.q.x, &c.q.y, &c.q.z};
-        S* qd[3] = {&c.qd.x, &c.qd.y, &c.qd.z};
-        for (int k = 0; k < dofOf(js.type); ++k) {
-          *q[k] = js.type == JointType::kBall ? S(0) : x_(o + k);
-          *qd[k] = x_(dof_ + o + k);
-        }
+        // (a ball's delta is 0 between updates; the accelerations do not enter a velocity)
+        const JointCoords<S> c = coordsOf<S>(j, [&](int k) { return x_(k); });
         const Mat3<S> hat = js.type == JointType::kBall ? ball_hat_[j].toRotationMatrix() : Mat3<S>::Identity();
         m = childMotion<S>(m, js, hat, c);
       }
@@ -726,7 +724,8 @@ class ChainEkf {
   }
 
   // The mount's field in link axes: the mean of the pair when both chips are fresh, else chip A.
-  bool magReading(const Sample& s, int i, Vec3<S>& z_link) const {
+  // pair: both chips were fresh (the mean has half the noise variance).
+  bool magReading(const Sample& s, int i, Vec3<S>& z_link, bool* pair = nullptr) const {
     const ImuSpec<S>& m = spec_.imus[i];
     if (!m.has_mag || !params_.use_mag) return false;
     const bool a = (s.fresh[i] & 4) && s.mag_a_uT[i].allFinite();
@@ -736,7 +735,7 @@ class ChainEkf {
     rz(0, 0) = rz(1, 1) = S(-1);  // chip B: A turned 180 deg about z
     const Vec3<S> za = m.R_link_mag_a * s.mag_a_uT[i], zb = m.R_link_mag_a * (rz * s.mag_b_uT[i]);
     z_link = a && b ? Vec3<S>(S(0.5) * (za + zb)) : a ? za : zb;
-    mag_pair_[i] = a && b;
+    if (pair) *pair = a && b;
     return true;
   }
 
@@ -767,7 +766,8 @@ class ChainEkf {
 
   void magRows(const Sample& s, const ReferenceMotion<S>& ref, int i, const ImuLin& L, const StateVec& x_prior) {
     Vec3<S> z;
-    if (!magReading(s, i, z)) return;
+    bool pair = false;
+    if (!magReading(s, i, z, &pair)) return;
     if (!mag_ref_ok_[i]) {
       if (!params_.rest_zeroing) captureMagReference(ref, i, z);
       return;  // with the rest phase, the reference is its mean
@@ -783,7 +783,7 @@ class ChainEkf {
       ++counters_.mag_disturbed;
       return;
     }
-    const S var = sq(params_.mag_noise_uT) * (mag_pair_[i] ? S(0.5) : S(1)) + sq(params_.mag_model_sigma_uT);
+    const S var = sq(params_.mag_noise_uT) * (pair ? S(0.5) : S(1)) + sq(params_.mag_model_sigma_uT);
     int hidx[kK + 3];
     S hval[kK + 3];
     for (int r = 6; r < 9; ++r) {
@@ -935,7 +935,6 @@ class ChainEkf {
   Vec3<S> rest_mag_[kMaxImus], block_mag_[kMaxImus], pend_mag_[kMaxImus], mag_ref_w_[kMaxImus];
   int rest_mag_n_[kMaxImus] = {}, block_mag_n_[kMaxImus] = {}, pend_mag_n_[kMaxImus] = {};
   bool mag_ref_ok_[kMaxImus] = {};
-  mutable bool mag_pair_[kMaxImus] = {};
   S mag_ref_dip_[kMaxImus] = {};
   Counters3d counters_{};
 };

@@ -233,10 +233,4 @@ inline void imuReading(const LinkMotion<T>& m, const ImuSpec<S>& imu, V3<T>& gyr
   accel = mulT(imu.R_link_sensor, mulT(m.R, a - g));
 }
 
-// World position of a point given in link axes (markers, joint centres).
-template <typename T, typename S>
-inline V3<T> pointPosition(const M3<T>& R, const V3<T>& origin, const Vec3<S>& p_link) {
-  return origin + mul(R, p_link);
-}
-
 }  // namespace linkfuse::est::c3d
