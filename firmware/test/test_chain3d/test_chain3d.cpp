@@ -76,6 +76,25 @@ Eigen::Vector3d logSO3(const Eigen::Matrix3d& r) {
   return aa.angle() * aa.axis();
 }
 
+// Central differences of a prediction over the whole state; the ball joint's (joint 0) entries
+// are applied as its right error, q <- q_hat Exp(delta). predict(e, h) fills h for the filter e.
+template <int M, typename Predict>
+Eigen::Matrix<double, M, Ekf::kMaxDim> numericJacobian(const Ekf& ekf, const Ekf::StateVec& x,
+                                                       const Eigen::Quaterniond& ball, Predict predict) {
+  auto f = [&](const Ekf::StateVec& xx) {
+    Ekf e = ekf;
+    Ekf::StateVec xm = xx;
+    const Eigen::Vector3d delta = xm.segment<3>(0);
+    xm.segment<3>(0).setZero();
+    e.setMean(xm);
+    e.setBall(0, ball * quatExpD(delta));
+    Eigen::Matrix<double, M, 1> h;
+    predict(e, h);
+    return h;
+  };
+  return linkfuse::test::centralDiff<M, Ekf::kMaxDim>(f, x, 1e-6);
+}
+
 }  // namespace
 
 TEST_CASE("chain3d Jacobians: forward-mode derivatives match central differences, ball error state included") {
@@ -100,20 +119,10 @@ TEST_CASE("chain3d Jacobians: forward-mode derivatives match central differences
       Eigen::Matrix<double, 6, 1> h;
       Eigen::Matrix<double, 6, Ekf::kMaxDim> H;
       ekf.predictImu(ref, i, h, H, dyn);
-      constexpr int n = Ekf::kMaxDim;
-      auto f = [&](const Eigen::Matrix<double, n, 1>& xx) {
-        Ekf e = ekf;
-        Ekf::StateVec xm = xx;
-        const Eigen::Vector3d delta = xm.segment<3>(0);
-        xm.segment<3>(0).setZero();
-        e.setMean(xm);
-        e.setBall(0, ball * quatExpD(delta));
-        Eigen::Matrix<double, 6, 1> hh;
+      const auto num = numericJacobian<6>(ekf, x, ball, [&](const Ekf& e, Eigen::Matrix<double, 6, 1>& hh) {
         Eigen::Matrix<double, 6, Ekf::kMaxDim> HH;
         e.predictImu(ref, i, hh, HH, dyn);
-        return hh;
-      };
-      const Eigen::Matrix<double, 6, n> num = linkfuse::test::centralDiff<6, n>(f, x, 1e-6);
+      });
       INFO("imu " << i << " dyn " << dyn << " rel err " << linkfuse::test::relMaxError(H, num));
       CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
     }
@@ -124,20 +133,10 @@ TEST_CASE("chain3d Jacobians: forward-mode derivatives match central differences
     Eigen::Vector3d h;
     Eigen::Matrix<double, 3, Ekf::kMaxDim> H;
     ekf.predictField(ref, i, h, H);
-    constexpr int n = Ekf::kMaxDim;
-    auto f = [&](const Eigen::Matrix<double, n, 1>& xx) {
-      Ekf e = ekf;
-      Ekf::StateVec xm = xx;
-      const Eigen::Vector3d delta = xm.segment<3>(0);
-      xm.segment<3>(0).setZero();
-      e.setMean(xm);
-      e.setBall(0, ball * quatExpD(delta));
-      Eigen::Vector3d hh;
+    const auto num = numericJacobian<3>(ekf, x, ball, [&](const Ekf& e, Eigen::Vector3d& hh) {
       Eigen::Matrix<double, 3, Ekf::kMaxDim> HH;
       e.predictField(ref, i, hh, HH);
-      return hh;
-    };
-    const Eigen::Matrix<double, 3, n> num = linkfuse::test::centralDiff<3, n>(f, x, 1e-6);
+    });
     INFO("field rows, imu " << i << " rel err " << linkfuse::test::relMaxError(H, num));
     CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
     CHECK(std::fabs(h.norm() - Eigen::Vector3d(18.0, -7.0, -43.0).norm()) < 1e-9);
@@ -168,20 +167,10 @@ TEST_CASE("chain3d field-state magnetometer rows: Jacobian over the pose and the
     Eigen::Vector3d h;
     Eigen::Matrix<double, 3, Ekf::kMaxDim> H;
     ekf.predictField(ref, i, h, H);
-    constexpr int n = Ekf::kMaxDim;
-    auto f = [&](const Eigen::Matrix<double, n, 1>& xx) {
-      Ekf e = ekf;
-      Ekf::StateVec xm = xx;
-      const Eigen::Vector3d delta = xm.segment<3>(0);
-      xm.segment<3>(0).setZero();
-      e.setMean(xm);
-      e.setBall(0, ball * quatExpD(delta));
-      Eigen::Vector3d hh;
+    const auto num = numericJacobian<3>(ekf, x, ball, [&](const Ekf& e, Eigen::Vector3d& hh) {
       Eigen::Matrix<double, 3, Ekf::kMaxDim> HH;
       e.predictField(ref, i, hh, HH);
-      return hh;
-    };
-    const Eigen::Matrix<double, 3, n> num = linkfuse::test::centralDiff<3, n>(f, x, 1e-6);
+    });
     INFO("imu " << i << " rel err " << linkfuse::test::relMaxError(H, num));
     CHECK(linkfuse::test::relMaxError(H, num) < 1e-6);
     CHECK(H.block<3, 3>(0, 3 * ekf.dof() + 9 + 3 * i).norm() > 1.0);  // the field columns are there
