@@ -23,6 +23,29 @@ using namespace linkfuse::est;
 
 namespace {
 
+// step(k) for k < steps, in batches of 100, each batch timed; returns a checksum of the state
+// (first_state() after each batch, so the work is not optimised away) and the median ns per step.
+template <typename Step, typename FirstState>
+double timedSteps(int steps, bool timed, double* median_ns, Step step, FirstState first_state) {
+  constexpr int kBatch = 100;
+  static double batch_ns[4096];
+  int n_batches = 0;
+  double checksum = 0;
+  for (int b = 0; b * kBatch < steps; ++b) {
+    const auto t0 = std::chrono::steady_clock::now();
+    for (int k = b * kBatch; k < std::min(steps, (b + 1) * kBatch); ++k) step(k);
+    const auto t1 = std::chrono::steady_clock::now();
+    if (timed && n_batches < 4096)
+      batch_ns[n_batches++] = std::chrono::duration<double, std::nano>(t1 - t0).count() / kBatch;
+    checksum += first_state();
+  }
+  if (timed && median_ns) {
+    std::sort(batch_ns, batch_ns + n_batches);
+    *median_ns = batch_ns[n_batches / 2];
+  }
+  return checksum;
+}
+
 template <int N, typename S>
 double runSteps(int steps, bool timed, double* median_ns) {
   static PlanarEkf<N, S> ekf;  // static: keeps a 24-state filter off the stack
@@ -31,25 +54,9 @@ double runSteps(int steps, bool timed, double* median_ns) {
   p.sensors.clamp_joint_limits = false;
   ekf.setup(p);
   const S dt = S(1e-3);
-  constexpr int kBatch = 100;
-  static double batch_ns[4096];
-  int n_batches = 0;
-  double checksum = 0;
-  for (int b = 0; b * kBatch < steps; ++b) {
-    const auto t0 = std::chrono::steady_clock::now();
-    for (int k = b * kBatch; k < std::min(steps, (b + 1) * kBatch); ++k) {
-      ekf.step(spinSample<N, S>(k, dt), dt);
-    }
-    const auto t1 = std::chrono::steady_clock::now();
-    if (timed && n_batches < 4096)
-      batch_ns[n_batches++] = std::chrono::duration<double, std::nano>(t1 - t0).count() / kBatch;
-    checksum += double(ekf.x()(0));
-  }
-  if (timed && median_ns) {
-    std::sort(batch_ns, batch_ns + n_batches);
-    *median_ns = batch_ns[n_batches / 2];
-  }
-  return checksum;
+  return timedSteps(
+      steps, timed, median_ns, [&](int k) { ekf.step(spinSample<N, S>(k, dt), dt); },
+      [&] { return double(ekf.x()(0)); });
 }
 
 // The 3D chain filter for a rig compiled in from its generated header (rigs/*.toml).
@@ -60,24 +67,9 @@ double runChainSteps(int steps, bool timed, double* median_ns) {
   ekf.setup(Chain::template spec<S>(), c3d::Params3d<S>{});
   const c3d::ReferenceMotion<S> ref;
   const S dt = S(1e-3);
-  constexpr int kBatch = 100;
-  static double batch_ns[4096];
-  int n_batches = 0;
-  double checksum = 0;
-  for (int b = 0; b * kBatch < steps; ++b) {
-    const auto t0 = std::chrono::steady_clock::now();
-    for (int k = b * kBatch; k < std::min(steps, (b + 1) * kBatch); ++k)
-      ekf.step(chainSample<F, S>(k, Chain::kImus), ref, dt);
-    const auto t1 = std::chrono::steady_clock::now();
-    if (timed && n_batches < 4096)
-      batch_ns[n_batches++] = std::chrono::duration<double, std::nano>(t1 - t0).count() / kBatch;
-    checksum += double(ekf.x()(0));
-  }
-  if (timed && median_ns) {
-    std::sort(batch_ns, batch_ns + n_batches);
-    *median_ns = batch_ns[n_batches / 2];
-  }
-  return checksum;
+  return timedSteps(
+      steps, timed, median_ns, [&](int k) { ekf.step(chainSample<F, S>(k, Chain::kImus), ref, dt); },
+      [&] { return double(ekf.x()(0)); });
 }
 
 struct Config {
