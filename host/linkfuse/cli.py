@@ -71,13 +71,20 @@ def _bench(args: argparse.Namespace) -> int:
     return 2
 
 
-def _chain_check(args) -> int:
+def _load_rig(path: str):
+    """The rig file, or None after printing why it cannot be used."""
     from .chain3d.rigfile import RigFileError, load
 
     try:
-        c = load(args.rig)
+        return load(path)
     except RigFileError as e:
         print(f"error: {e}", file=sys.stderr)
+        return None
+
+
+def _chain_check(args) -> int:
+    c = _load_rig(args.rig)
+    if c is None:
         return 2
     print(f"{c.name}: {c.description}")
     print(f"reference {c.reference!r}; {len(c.segments)} segments, {c.dof} DoF, {len(c.imus)} IMUs, "
@@ -90,15 +97,10 @@ def _chain_check(args) -> int:
 
 
 def _chain_header(args) -> int:
-    from .chain3d.rigfile import RigFileError, load
-
-    try:
-        c = load(args.rig)
-    except RigFileError as e:
-        print(f"error: {e}", file=sys.stderr)
+    c = _load_rig(args.rig)
+    if c is None:
         return 2
-    symbol = args.symbol or "".join(p.capitalize() for p in c.name.replace("-", "_").split("_"))
-    text = c.to_header(symbol)
+    text = c.to_header(args.symbol or c.header_symbol)
     if args.out == "-":
         sys.stdout.write(text)
     else:
@@ -107,14 +109,10 @@ def _chain_header(args) -> int:
 
 
 def _chain_simulate(args) -> int:
-    import numpy as np
+    from .chain3d import fusion3d, sim
 
-    from .chain3d import fusion3d, rigfile, sim
-
-    try:
-        c = rigfile.load(args.rig)
-    except rigfile.RigFileError as e:
-        print(f"error: {e}", file=sys.stderr)
+    c = _load_rig(args.rig)
+    if c is None:
         return 2
     kinds = [s.joint for s in c.segments]
     motion = sim.arm_swing(c) if kinds == ["ball", "two_axis"] else sim.dummy_sled(c) if len(kinds) == 5 else None

@@ -26,9 +26,8 @@ def test_example_rigs_load_and_build_a_filter(name, dof, imus):
 @pytest.mark.parametrize("name", ["sled2", "arm5", "dummy12"])
 def test_committed_firmware_headers_are_what_the_rig_files_give(name):
     c = rigfile.load(RIGS / f"{name}.toml")
-    symbol = "".join(p.capitalize() for p in c.name.split("_"))
     path = REPO_ROOT / "firmware/lib/linkfuse_estimator/src/linkfuse/chains" / f"{name}.hpp"
-    assert path.read_text() == c.to_header(symbol), f"regenerate: linkfuse chain header rigs/{name}.toml -o {path}"
+    assert path.read_text() == c.to_header(c.header_symbol), f"regenerate: linkfuse chain header rigs/{name}.toml -o {path}"
 
 
 GOOD = """

@@ -152,6 +152,11 @@ class Chain:
                 for link, imu in self.imus]
         return dict(joints=joints, imus=imus)
 
+    @property
+    def header_symbol(self) -> str:
+        """The struct name `linkfuse chain header` gives the chain: arm5 -> Arm5."""
+        return "".join(p.capitalize() for p in self.name.replace("-", "_").split("_"))
+
     def to_header(self, symbol: str = "kChain") -> str:
         """A C++ header defining `make<symbol>()` -> ChainSpec sized exactly for this chain, and
         the template arguments of its filter (the firmware compiles one chain in)."""
