@@ -97,26 +97,30 @@ HostEkf::Spec specFromDict(const nb::dict& d) {
   X(gyro_bias_rw_rad_s_sqrt_s) X(gate_sigma) X(qs_force_tol_m_s2) X(qs_rate_tol_rad_s) X(qs_zero_rate_sigma_rad_s) \
   X(qs_zero_acc_sigma_rad_s2) X(rest_rate_threshold_rad_s) X(gyro_rel_error) X(accel_rel_error) X(accel_model_sigma_m_s2) X(qs_zero_rate_tol_rad_s) X(mag_noise_uT) X(mag_model_sigma_uT) X(mag_norm_tol) X(mag_dip_tol_rad) X(mag_field_var_per_m) X(mag_field_rw_uT_sqrt_s)
 
+// The integer and switch parameters.
+#define LF_PARAMS3D_INT(X) X(order) X(rest_min_samples) X(qs_hold_samples)
+#define LF_PARAMS3D_BOOL(X) X(estimate_gyro_bias) X(quasi_static) X(rest_zeroing) X(use_mag) X(mag_field_state)
+
 Params3d<double> paramsFromDict(const nb::dict& d) {
   Params3d<double> p;
   for (auto item : d) {
     const std::string k = nb::cast<std::string>(item.first);
     bool known = false;
-#define X(name)                                   \
-  if (k == #name) {                               \
-    p.name = nb::cast<double>(item.second);       \
-    known = true;                                 \
+#define XT(T, name)                       \
+  if (k == #name) {                       \
+    p.name = nb::cast<T>(item.second);    \
+    known = true;                         \
   }
-    LF_PARAMS3D(X)
-#undef X
-    if (k == "order") p.order = nb::cast<int>(item.second), known = true;
-    if (k == "estimate_gyro_bias") p.estimate_gyro_bias = nb::cast<bool>(item.second), known = true;
-    if (k == "quasi_static") p.quasi_static = nb::cast<bool>(item.second), known = true;
-    if (k == "rest_zeroing") p.rest_zeroing = nb::cast<bool>(item.second), known = true;
-    if (k == "rest_min_samples") p.rest_min_samples = nb::cast<int>(item.second), known = true;
-    if (k == "qs_hold_samples") p.qs_hold_samples = nb::cast<int>(item.second), known = true;
-    if (k == "use_mag") p.use_mag = nb::cast<bool>(item.second), known = true;
-    if (k == "mag_field_state") p.mag_field_state = nb::cast<bool>(item.second), known = true;
+#define XD(name) XT(double, name)
+#define XI(name) XT(int, name)
+#define XB(name) XT(bool, name)
+    LF_PARAMS3D(XD)
+    LF_PARAMS3D_INT(XI)
+    LF_PARAMS3D_BOOL(XB)
+#undef XD
+#undef XI
+#undef XB
+#undef XT
     if (!known) throw std::invalid_argument("unknown chain3d parameter: " + k);
   }
   return p;
@@ -126,15 +130,9 @@ nb::dict paramsToDict(const Params3d<double>& p) {
   nb::dict d;
 #define X(name) d[#name] = p.name;
   LF_PARAMS3D(X)
+  LF_PARAMS3D_INT(X)
+  LF_PARAMS3D_BOOL(X)
 #undef X
-  d["order"] = p.order;
-  d["estimate_gyro_bias"] = p.estimate_gyro_bias;
-  d["quasi_static"] = p.quasi_static;
-  d["rest_zeroing"] = p.rest_zeroing;
-  d["rest_min_samples"] = p.rest_min_samples;
-  d["qs_hold_samples"] = p.qs_hold_samples;
-  d["use_mag"] = p.use_mag;
-  d["mag_field_state"] = p.mag_field_state;
   return d;
 }
 
