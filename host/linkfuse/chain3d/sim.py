@@ -123,12 +123,12 @@ def truth_of(chain: Chain, motion: Motion, rate_hz: float = 1000.0, h: float = 1
     R0, p0, phis = _poses(chain, motion, t)
     Rm, pm, _ = _poses(chain, motion, t - h)
     Rp, pp, _ = _poses(chain, motion, t + h)
-    Rmm, _, _ = _poses(chain, motion, t - 2 * h)
-    Rpp, _, _ = _poses(chain, motion, t + 2 * h)
+    Rmm, _ = motion.ref_pose(t - 2 * h)  # only the reference's angular acceleration needs +-2h
+    Rpp, _ = motion.ref_pose(t + 2 * h)
     # reference motion in world axes
     w_ref = np.einsum("tij,tj->ti", R0[:, 0], _log(np.swapaxes(Rm[:, 0], -1, -2) @ Rp[:, 0]) / (2 * h))
-    w_m = np.einsum("tij,tj->ti", Rm[:, 0], _log(np.swapaxes(Rmm[:, 0], -1, -2) @ R0[:, 0]) / (2 * h))
-    w_p = np.einsum("tij,tj->ti", Rp[:, 0], _log(np.swapaxes(R0[:, 0], -1, -2) @ Rpp[:, 0]) / (2 * h))
+    w_m = np.einsum("tij,tj->ti", Rm[:, 0], _log(np.swapaxes(Rmm, -1, -2) @ R0[:, 0]) / (2 * h))
+    w_p = np.einsum("tij,tj->ti", Rp[:, 0], _log(np.swapaxes(R0[:, 0], -1, -2) @ Rpp) / (2 * h))
     a_ref = (pp[:, 0] - 2 * p0[:, 0] + pm[:, 0]) / h ** 2
     gyro, accel = [], []
     for link, imu in chain.imus:
