@@ -34,17 +34,18 @@ ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+sca
                     "proposed+rest+arn+field+pair", "proposed+rest+arn+highg")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
-_SCALE_FILTERS = {2: _core.PlanarEkf2Scale}  # compiled with the gyro scale states (5N)
+_CALIB_FILTERS = {2: _core.PlanarEkf2Calib}  # compiled with the self-calibration states (6N)
 
 
 def make_filter(p: dict):
-    """The C++ filter for these parameters: the build with gyro scale states when they are
-    switched on (estimate_gyro_scale), else the 4N-state one."""
+    """The C++ filter for these parameters: the build with the self-calibration states when any
+    is switched on (estimate_gyro_scale, estimate_accel_offset), else the 4N-state one."""
     n = len(p["links"])
-    if p.get("sensors", {}).get("estimate_gyro_scale"):
-        if n not in _SCALE_FILTERS:
-            raise ValueError(f"gyro scale states are built for {sorted(_SCALE_FILTERS)} links, not {n}")
-        return _SCALE_FILTERS[n](p)
+    s = p.get("sensors", {})
+    if s.get("estimate_gyro_scale") or s.get("estimate_accel_offset"):
+        if n not in _CALIB_FILTERS:
+            raise ValueError(f"the calibration states are built for {sorted(_CALIB_FILTERS)} links, not {n}")
+        return _CALIB_FILTERS[n](p)
     return _FILTERS[n](p)
 
 

@@ -4,7 +4,8 @@ checking the C++ core step by step (tests/test_core_binding.py), VQF's habit.
 It follows firmware/lib/linkfuse_estimator/ (same state layout, models and update order) but takes
 its Jacobians by central differences instead of the C++ analytic ones, so the two agree only if
 both are right. Parameters are the binding's dict (linkfuse._core.default_params).
-State x = [q (N) | qd (N) | b_g (N) | phi (N)].
+State x = [q (N) | qd (N) | b_g (N) | phi (N)], or with the calibration states (gyro scale or
+accelerometer offsets switched on: the C++ kCalib build) [q | qd | b_g | k_g | b_a | phi].
 """
 
 from __future__ import annotations
@@ -36,7 +37,9 @@ class ReferenceEkf:
         s = p["sensors"]
         self.bias = s["estimate_gyro_bias"]
         self.scale = s.get("estimate_gyro_scale", False)
-        self.dim = 5 * n if self.scale else 4 * n  # [q | qd | b_g | (k_g) | clones]
+        self.offset = s.get("estimate_accel_offset", False)
+        self.calib = self.scale or self.offset
+        self.dim = 6 * n if self.calib else 4 * n  # [q | qd | b_g | (k_g | b_a) | clones]
         self.clone0 = self.dim - n
         self.x = np.zeros(self.dim)
         self.x[:n] = [l["q0_rad"] for l in L]
@@ -47,8 +50,12 @@ class ReferenceEkf:
             d[2 * n:3 * n] = p["sigma0_gyro_bias_rad_s"] ** 2
         self.scale_links = np.array([self.scale and (i > 0 or s.get("gyro_scale_base_link", False))
                                      for i in range(n)], dtype=float)
+        self.offset_links = np.array([self.offset and (i > 0 or s.get("accel_offset_base_link", False))
+                                      for i in range(n)], dtype=float)
         if self.scale:
             d[3 * n:4 * n] = self.scale_links * p["sigma0_gyro_scale"] ** 2
+        if self.offset:
+            d[4 * n:5 * n] = self.offset_links * p["sigma0_accel_offset_m_s2"] ** 2
         self.P = np.diag(d)
         self.scale_hold_s = 0.0  # scale states held (zero gain) after a model-error event
         self.ref = [None] * n  # magnetometer reference (vector, variance)
@@ -95,6 +102,8 @@ class ReferenceEkf:
             self.P[2 * n:3 * n, 2 * n:3 * n] += np.eye(n) * p["gyro_bias_rw_rad_s_sqrt_s"] ** 2 * dt
         if self.scale:
             self.P[3 * n:4 * n, 3 * n:4 * n] += np.diag(self.scale_links) * p["gyro_scale_rw_per_sqrt_s"] ** 2 * dt
+        if self.offset:
+            self.P[4 * n:5 * n, 4 * n:5 * n] += np.diag(self.offset_links) * p["accel_offset_rw_m_s2_sqrt_s"] ** 2 * dt
         self.clamp()
 
     def clamp(self):
@@ -115,9 +124,9 @@ class ReferenceEkf:
                 return False
             self.gate_run[kind] = 0
         K = self.P @ H.T @ np.linalg.inv(S)
-        if self.scale and self.scale_hold_s > 0:
+        if self.calib and self.scale_hold_s > 0:
             n = self.n
-            K[3 * n:4 * n] = 0  # Schmidt: the scale states are held; Joseph below is valid for any K
+            K[3 * n:5 * n] = 0  # Schmidt: the calibration states are held; Joseph below is valid for any K
         self.x = self.x + K @ y
         I_KH = np.eye(len(self.x)) - K @ H
         self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
@@ -134,14 +143,17 @@ class ReferenceEkf:
     def gyro_innov(self, x, z, use):
         n = self.n
         w = self.T @ x[n:2 * n]
-        k = x[3 * n:4 * n] if self.scale else 0.0
+        k = x[3 * n:4 * n] if self.calib else 0.0
         return np.where(use, z - ((1 + k) * w + x[2 * n:3 * n]), 0.0)
 
     def accel_terms(self, x, a):
         """pseudo_i - h_i for the thesis mounting (IMU i-1 on joint i): h_i = -s_i w_i^2,
-        pseudo_i = a_i,x - (cos q_i a_{i-1},x + sin q_i a_{i-1},y)."""
+        pseudo_i = a_i,x - (cos q_i a_{i-1},x + sin q_i a_{i-1},y), each a_k,x less its offset
+        state b_k with the calibration states."""
         n = self.n
         q, w = x[:n], self.T @ x[n:2 * n]
+        if self.calib:
+            a = [np.array([a[k][0] - x[4 * n + k], a[k][1]]) for k in range(n)]
         out = np.zeros(n)
         for i in range(n):
             s_i = self.p["imu"][i]["pos_link_m"][0]
@@ -181,7 +193,7 @@ class ReferenceEkf:
                         continue
                     s_ii = H[i] @ self.P @ H[i] + R[i, i]
                     need = y[i] ** 2 / g2
-                    gain = 1 + (self.x[3 * n + i] if self.scale else 0.0)
+                    gain = 1 + (self.x[3 * n + i] if self.calib else 0.0)
                     if need > s_ii:
                         self.P[n + i, n + i] += (need - s_ii) / gain ** 2
                         self.scale_hold_s = p["scale_hold_s"]

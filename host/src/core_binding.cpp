@@ -68,10 +68,14 @@ const char* magModelName(MagModel m) {
 #define LF_SCALARS(X)                                                                         \
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
-  X(gyro_bias_rw_rad_s_sqrt_s) X(gyro_scale_rw_per_sqrt_s) X(sigma0_gyro_scale) X(scale_hold_s) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
+  X(gyro_bias_rw_rad_s_sqrt_s) X(gyro_scale_rw_per_sqrt_s) X(sigma0_gyro_scale) X(scale_hold_s) X(accel_offset_rw_m_s2_sqrt_s) X(sigma0_accel_offset_m_s2) X(sigma_rest_accel_offset_m_s2) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
   X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma) X(highg_range_m_s2) X(highg_noise_m_s2) X(field_heading_var_per_m) X(field_heading_rw_rad_sqrt_s) X(field_pair_length_m) X(field_pair_tau_s)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
+// SensorSet's switches (mag_model and mag_source are strings, handled apart).
+#define LF_SENSOR_BOOLS(X) \
+  X(gyro) X(accel) X(estimate_gyro_bias) X(estimate_gyro_scale) X(gyro_scale_base_link) X(estimate_accel_offset) \
+  X(accel_offset_base_link) X(adaptive_rate_noise) X(use_highg) X(clamp_joint_limits) X(rest_zeroing)
 
 template <int N, typename S>
 nb::dict paramsToDict(const Params<N, S>& p) {
@@ -107,17 +111,11 @@ nb::dict paramsToDict(const Params<N, S>& p) {
   d["mag_a"] = ma;
   d["mag_b"] = mb;
   nb::dict s;
-  s["gyro"] = p.sensors.gyro;
-  s["accel"] = p.sensors.accel;
+#define X(f) s[#f] = p.sensors.f;
+  LF_SENSOR_BOOLS(X)
+#undef X
   s["mag_model"] = magModelName(p.sensors.mag_model);
   s["mag_source"] = p.sensors.mag_source == MagSource::kSingle ? "single" : "pair";
-  s["estimate_gyro_bias"] = p.sensors.estimate_gyro_bias;
-  s["estimate_gyro_scale"] = p.sensors.estimate_gyro_scale;
-  s["adaptive_rate_noise"] = p.sensors.adaptive_rate_noise;
-  s["use_highg"] = p.sensors.use_highg;
-  s["gyro_scale_base_link"] = p.sensors.gyro_scale_base_link;
-  s["clamp_joint_limits"] = p.sensors.clamp_joint_limits;
-  s["rest_zeroing"] = p.sensors.rest_zeroing;
   d["sensors"] = s;
   return d;
 }
@@ -173,15 +171,14 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
   per_link("mag_b", [&](int i, nb::handle h) { mountFromDict(h, p.mag_b[i]); });
   if (d.contains("sensors")) {
     nb::dict s = nb::cast<nb::dict>(d["sensors"]);
-    if (s.contains("gyro")) p.sensors.gyro = nb::cast<bool>(s["gyro"]);
-    if (s.contains("accel")) p.sensors.accel = nb::cast<bool>(s["accel"]);
-    if (s.contains("estimate_gyro_bias")) p.sensors.estimate_gyro_bias = nb::cast<bool>(s["estimate_gyro_bias"]);
-    if (s.contains("estimate_gyro_scale")) p.sensors.estimate_gyro_scale = nb::cast<bool>(s["estimate_gyro_scale"]);
-    if (s.contains("adaptive_rate_noise")) p.sensors.adaptive_rate_noise = nb::cast<bool>(s["adaptive_rate_noise"]);
-    if (s.contains("use_highg")) p.sensors.use_highg = nb::cast<bool>(s["use_highg"]);
-    if (s.contains("gyro_scale_base_link")) p.sensors.gyro_scale_base_link = nb::cast<bool>(s["gyro_scale_base_link"]);
-    if (s.contains("clamp_joint_limits")) p.sensors.clamp_joint_limits = nb::cast<bool>(s["clamp_joint_limits"]);
-    if (s.contains("rest_zeroing")) p.sensors.rest_zeroing = nb::cast<bool>(s["rest_zeroing"]);
+    for (auto [k, v] : s) {
+      const std::string key = nb::cast<std::string>(k);
+      bool known = key == "mag_model" || key == "mag_source";
+#define X(f) if (key == #f) { p.sensors.f = nb::cast<bool>(v); known = true; }
+      LF_SENSOR_BOOLS(X)
+#undef X
+      if (!known) throw std::invalid_argument("unknown sensor switch '" + key + "'");
+    }
     if (s.contains("mag_model")) {
       const std::string m = nb::cast<std::string>(s["mag_model"]);
       if (m == "none") p.sensors.mag_model = MagModel::kNone;
@@ -199,9 +196,9 @@ Params<N, S> paramsFromDict(const nb::dict& d) {
   return p;
 }
 
-template <int N, typename S, bool kScale = false>
+template <int N, typename S, bool kCalib = false>
 struct PyFilter {
-  using F = PlanarEkf<N, S, kScale>;
+  using F = PlanarEkf<N, S, kCalib>;
   static constexpr int D = F::kDim;
   F ekf;
 
@@ -365,9 +362,9 @@ struct PyFilter {
   }
 };
 
-template <int N, typename S, bool kScale = false>
+template <int N, typename S, bool kCalib = false>
 void bindFilter(nb::module_& m, const char* name) {
-  using PF = PyFilter<N, S, kScale>;
+  using PF = PyFilter<N, S, kCalib>;
   nb::class_<PF>(m, name)
       .def(nb::init<const nb::dict&>(), nb::arg("params"))
       .def_prop_ro_static("n_links", [](nb::handle) { return N; })
@@ -519,7 +516,7 @@ NB_MODULE(_core, m) {
   bindFilter<5, double>(m, "PlanarEkf5");
   bindFilter<6, double>(m, "PlanarEkf6");
   bindFilter<2, float>(m, "PlanarEkf2f");
-  bindFilter<2, double, true>(m, "PlanarEkf2Scale");  // with the gyro scale-factor states (5N)
+  bindFilter<2, double, true>(m, "PlanarEkf2Calib");  // with the self-calibration states (6N)
   m.def("parse_candump", &parseCandump, nb::arg("text"),
         "Parses candump .log text; returns t, id, length, fd, error, data (n, 64) and bad_lines.");
   m.def("default_params", [](int n) -> nb::dict {

@@ -1,6 +1,6 @@
 """The C++ estimator core through the binding, against the numpy reference, on simulated data.
 
-Conventions: state [q, qd, b_g, phi] (N = 2), or [q, qd, b_g, k_g, phi] in the build with scale states, 1 kHz; the reference takes its Jacobians by
+Conventions: state [q, qd, b_g, phi] (N = 2), or [q, qd, b_g, k_g, b_a, phi] in the build with the calibration states, 1 kHz; the reference takes its Jacobians by
 central differences, the C++ core analytically. What this proves: the two agree step by step
 (every sensor set: conventional, DMF, proposed) through rest, release, impact and joint-stop
 hits; run_batch equals stepping; parameters round-trip and bad ones are refused with a message.
@@ -25,13 +25,17 @@ def run():
 @pytest.mark.parametrize("method, extra", [("conventional", {}), ("dmf", {}), ("proposed", {}),
                                            ("dmf", {"estimate_gyro_scale": True}),
                                            ("proposed", {"estimate_gyro_scale": True}),
-                                           ("dmf", {"estimate_gyro_scale": True, "adaptive_rate_noise": True})])
+                                           ("dmf", {"estimate_gyro_scale": True, "adaptive_rate_noise": True}),
+                                           ("dmf", {"estimate_accel_offset": True}),
+                                           ("proposed", {"estimate_accel_offset": True, "accel_offset_base_link": True,
+                                                         "estimate_gyro_scale": True, "adaptive_rate_noise": True})])
 def test_cpp_core_matches_numpy_reference_step_by_step(run, method, extra):
     p = rig_params(run.rig, run.suite)
     p["sensors"] = {**p["sensors"], **SENSOR_SETS[method], **extra}
     cpp = make_filter(p)
     ref = ReferenceEkf(cpp.params)
-    assert cpp.dim == (10 if extra.get("estimate_gyro_scale") else 8)
+    calib = extra.get("estimate_gyro_scale") or extra.get("estimate_accel_offset")
+    assert cpp.dim == (12 if calib else 8)
     g, a, ma, mb, fl, dt = filter_inputs(run.raw)
     worst_x, worst_p = 0.0, 0.0
     steps = range(0, 1400)  # rest, release, pull, impact and the first stop hits
@@ -42,7 +46,7 @@ def test_cpp_core_matches_numpy_reference_step_by_step(run, method, extra):
         worst_p = max(worst_p, float(np.max(np.abs(cpp.P - ref.P) / (np.abs(ref.P).max() + 1e-300))))
     # The reference's Jacobians are central differences (h = 1e-7): with the scale states the
     # gyro row's scale column (= omega, up to ~10 rad/s) carries a little more of that error.
-    tol_x = 5e-6 if extra.get("estimate_gyro_scale") else 1e-6
+    tol_x = 5e-6 if calib else 1e-6
     assert worst_x < tol_x, worst_x
     assert worst_p < 1e-5, worst_p
 

@@ -60,6 +60,7 @@ struct Truth {
   Eigen::Matrix<double, 2 * N, 1> z;  // [q; qd]
   Eigen::Matrix<double, N, 1> bias;   // gyro biases, rad/s
   Eigen::Matrix<double, N, 1> scale = Eigen::Matrix<double, N, 1>::Zero();  // gyro scale errors
+  Eigen::Matrix<double, N, 1> accel_offset = Eigen::Matrix<double, N, 1>::Zero();  // along the link, m/s^2
 };
 
 // Draws a standard normal vector and colours it with the Cholesky factor of cov.
@@ -112,7 +113,7 @@ Sample<N, double> makeSample(const Params<N, double>& p, const ChainCoefficients
   for (int i = 0; i < N; ++i) {
     const Eigen::Vector2d a_w = pointAccelWorld<N>(p, th, om, al, i, p.imu[i].pos_link_m);
     const Eigen::Vector2d a_l = rot2<double>(th(i)).transpose() * a_w;
-    Eigen::Vector3d a3(a_l.x() + nz(p.accel_noise_m_s2), a_l.y() + nz(p.accel_noise_m_s2),
+    Eigen::Vector3d a3(a_l.x() + t.accel_offset(i) + nz(p.accel_noise_m_s2), a_l.y() + nz(p.accel_noise_m_s2),
                        kGravity + nz(p.accel_noise_m_s2));
     s.accel_m_s2[i] = p.imu[i].R_link_sensor.transpose() * a3;
     Eigen::Vector3d g3(nz(p.gyro_noise_rad_s), nz(p.gyro_noise_rad_s),

@@ -23,7 +23,7 @@ namespace {
 constexpr int kN = 2;
 using Ekf = PlanarEkf<kN, double>;
 using L = StateLayout<kN>;
-using EkfS = PlanarEkf<kN, double, true>;  // with the gyro scale states
+using EkfS = PlanarEkf<kN, double, true>;  // with the calibration states (gyro scales, accelerometer offsets)
 using LS = StateLayout<kN, true>;
 
 Params<kN, double> testParams(SensorSet ss) {
@@ -332,6 +332,64 @@ TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal t
   ekf.setup(testParams(ss));
   CHECK(ekf.P()(LS::gyroScale(0), LS::gyroScale(0)) == 0.0);
   CHECK(ekf.P()(LS::gyroScale(1), LS::gyroScale(1)) > 0.0);
+}
+
+TEST_CASE("accelerometer offsets along the links are learned from the DMF rows") {
+  // GIVEN a spinning chain whose accelerometers read 0.3 and -0.25 m/s^2 off along their links
+  // (a few times the BNO055's +-80 mg zero-g offset would be 0.8), DMF without magnetometers,
+  // gyro biases estimated too  WHEN the filter estimates offset states  THEN it finds them within
+  // 0.03 m/s^2 and the rate error shrinks; without them the rates carry b / (2 l omega).
+  SensorSet ss = dmfSensorSet();
+  ss.mag_model = MagModel::kNone;
+  ss.clamp_joint_limits = false;
+  ss.accel_offset_base_link = true;  // the synthetic base does not accelerate
+  double rate_err[2] = {0, 0};
+  for (int with_offset = 0; with_offset < 2; ++with_offset) {
+    ss.estimate_accel_offset = with_offset == 1;
+    auto p = testParams(ss);
+    for (auto& l : p.links) l.damping_N_m_s = 0.0;
+    ChainCoefficients<kN, double> cf;
+    cf.setup(p);
+    EkfS ekf;
+    ekf.setup(p);
+    std::mt19937 rng(10);
+    Truth<kN> t;
+    t.z << 0.3, 0.2, 8.0, -3.0;
+    t.bias << 0.004, -0.006;
+    t.accel_offset << 0.3, -0.25;
+    EkfS::StateVec xm = ekf.x();
+    xm.head<4>() = t.z;
+    ekf.setMean(xm);
+    auto pq = p;
+    pq.torque_psd_N2m2s = 1e-6;
+    pq.gyro_bias_rw_rad_s_sqrt_s = 0;
+    double err2 = 0;
+    int n = 0;
+    for (int k = 0; k < 4000; ++k) {
+      truthStep<kN>(pq, cf, t, 1e-3, rng);
+      ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
+      if (k >= 2000) {
+        err2 += (ekf.x().segment<2>(LS::kRate) - t.z.tail<2>()).squaredNorm();
+        ++n;
+      }
+    }
+    rate_err[with_offset] = std::sqrt(err2 / n);
+    if (with_offset) {
+      const Eigen::Vector2d b_hat = ekf.x().segment<2>(LS::kAccelOffset);
+      INFO("offset true " << t.accel_offset.transpose() << " estimated " << b_hat.transpose());
+      CHECK((b_hat - t.accel_offset).cwiseAbs().maxCoeff() < 0.03);
+      CHECK(std::sqrt(ekf.P()(LS::accelOffset(1), LS::accelOffset(1))) < 0.03);
+    }
+  }
+  INFO("rate RMSE without offset states " << rate_err[0] << ", with " << rate_err[1] << " rad/s");
+  CHECK(rate_err[1] < 0.2 * rate_err[0]);
+  // By default link 1's offset is not estimated (its DMF row sees the base's acceleration), and
+  // a rest phase leaves the states at 0 with the rest mean's small variance.
+  ss.accel_offset_base_link = false;
+  EkfS ekf;
+  ekf.setup(testParams(ss));
+  CHECK(ekf.P()(LS::accelOffset(0), LS::accelOffset(0)) == 0.0);
+  CHECK(ekf.P()(LS::accelOffset(1), LS::accelOffset(1)) == doctest::Approx(0.16));
 }
 
 TEST_CASE("adaptive rate noise: a gyro jump the model missed goes into the rates, not the scale") {

@@ -19,19 +19,22 @@ using namespace linkfuse::test;
 
 namespace {
 
-template <int N, bool kScale = false>
-using X = Eigen::Matrix<double, StateLayout<N, kScale>::kDim, 1>;
+template <int N, bool kCalib = false>
+using X = Eigen::Matrix<double, StateLayout<N, kCalib>::kDim, 1>;
 
-template <int N, bool kScale = false>
-X<N, kScale> randomFullState(std::mt19937& rng) {
-  using L = StateLayout<N, kScale>;
+template <int N, bool kCalib = false>
+X<N, kCalib> randomFullState(std::mt19937& rng) {
+  using L = StateLayout<N, kCalib>;
   std::uniform_real_distribution<double> ua(-3, 3), ur(-12, 12), ub(-0.05, 0.05);
-  X<N, kScale> x;
+  X<N, kCalib> x;
   for (int i = 0; i < N; ++i) {
     x(L::angle(i)) = ua(rng);
     x(L::rate(i)) = ur(rng);
     x(L::gyroBias(i)) = ub(rng);
-    if constexpr (kScale) x(L::gyroScale(i)) = ub(rng);  // scale errors of a few percent
+    if constexpr (kCalib) {
+      x(L::gyroScale(i)) = ub(rng);                 // scale errors of a few percent
+      x(L::accelOffset(i)) = 20 * ub(rng);          // offsets up to 1 m/s^2
+    }
     x(L::clone(i)) = ua(rng);
   }
   return x;
@@ -45,45 +48,58 @@ std::array<Eigen::Vector2d, N> randomAccels(std::mt19937& rng) {
   return a;
 }
 
-template <int N>
+// kCalib: with the accelerometer offset states, applied to a random subset of the IMUs (the
+// others' readings stand for the high-g part's, which the states do not describe).
+template <int N, bool kCalib = false>
 void accelJacobian(Params<N, double> p, unsigned seed) {
+  constexpr int D = StateLayout<N, kCalib>::kDim;
   std::mt19937 rng(seed);
   ChainCoefficients<N, double> cf;
   cf.setup(p);
   std::array<bool, N> ok;
   ok.fill(true);
   double worst = 0;
+  int offset_columns = 0;
   for (int t = 0; t < 20; ++t) {
-    const auto x = randomFullState<N>(rng);
+    const auto x = randomFullState<N, kCalib>(rng);
     const auto a = randomAccels<N>(rng);
-    Measurement<double, N, StateLayout<N>::kDim> m;
-    REQUIRE(accelMeasurement<N, double>(p, cf, x, a, ok, m));
-    const auto num = centralDiff<N, StateLayout<N>::kDim>(
-        [&](const X<N>& xx) {
-          Measurement<double, N, StateLayout<N>::kDim> mm;
-          accelMeasurement<N, double>(p, cf, xx, a, ok, mm);
+    std::array<bool, N> bno;
+    for (auto& b : bno) b = (rng() % 4) != 0;
+    Measurement<double, N, D> m;
+    REQUIRE(accelMeasurement<N, double>(p, cf, x, a, ok, m, nullptr, &bno));
+    const auto num = centralDiff<N, D>(
+        [&](const X<N, kCalib>& xx) {
+          Measurement<double, N, D> mm;
+          accelMeasurement<N, double>(p, cf, xx, a, ok, mm, nullptr, &bno);
           return Eigen::Matrix<double, N, 1>(-mm.y);
         },
         x);
     worst = std::max(worst, relMaxError(m.H, num));
+    if constexpr (kCalib)
+      for (int k = 0; k < N; ++k) {
+        const bool nonzero = m.H.col(StateLayout<N, kCalib>::accelOffset(k)).norm() > 0;
+        CHECK(nonzero == bno[k]);  // an offset state enters only through its own reading
+        offset_columns += nonzero;
+      }
   }
   INFO("worst relative H error " << worst);
   CHECK(worst < 1e-6);
+  if (kCalib) CHECK(offset_columns > 0);
 }
 
-template <int N, bool kScale>
+template <int N, bool kCalib>
 void gyroJacobian(unsigned seed) {
-  constexpr int D = StateLayout<N, kScale>::kDim;
+  constexpr int D = StateLayout<N, kCalib>::kDim;
   std::mt19937 rng(seed);
   const auto p = sledRigParams<N, double>();
   std::array<bool, N> use;
   use.fill(true);
   const Eigen::Matrix<double, N, 1> z = Eigen::Matrix<double, N, 1>::Random();
-  const auto x = randomFullState<N, kScale>(rng);
+  const auto x = randomFullState<N, kCalib>(rng);
   Measurement<double, N, D> m;
   gyroMeasurement<N, double>(p, x, z, use, m);
   const auto num = centralDiff<N, D>(
-      [&](const X<N, kScale>& xx) {
+      [&](const X<N, kCalib>& xx) {
         Measurement<double, N, D> mm;
         gyroMeasurement<N, double>(p, xx, z, use, mm);
         return Eigen::Matrix<double, N, 1>(-mm.y);
@@ -144,6 +160,12 @@ TEST_CASE("DMF accelerometer H matches finite differences, N = 3, thesis mountin
 TEST_CASE("DMF accelerometer H matches finite differences, N = 2 and 3, off-joint mounts") {
   accelJacobian<2>(offsetMounts<2>(), 15);
   accelJacobian<3>(offsetMounts<3>(), 16);
+}
+
+TEST_CASE("DMF accelerometer H with the accelerometer offset states matches finite differences") {
+  accelJacobian<2, true>(sledRigParams<2, double>(), 22);
+  accelJacobian<3, true>(sledRigParams<3, double>(), 23);
+  accelJacobian<3, true>(offsetMounts<3>(), 24);
 }
 
 TEST_CASE("magnetometer H matches finite differences: initial and previous-step reference") {

@@ -103,12 +103,13 @@ struct MagReference {
   S gradient_rad_m = S(0);
 };
 
-// kScale: compile the gyro scale-factor states in (SensorSet::estimate_gyro_scale then switches
-// them on at run time); without it the filter has 4N states and the switch is ignored.
-template <int N, typename S = float, bool kScale = false>
+// kCalib: compile the self-calibration states in (gyro scale factors and accelerometer offsets
+// along the links; SensorSet::estimate_gyro_scale / estimate_accel_offset switch each kind on at
+// run time); without it the filter has 4N states and the switches are ignored.
+template <int N, typename S = float, bool kCalib = false>
 class PlanarEkf {
  public:
-  using Layout = StateLayout<N, kScale>;
+  using Layout = StateLayout<N, kCalib>;
   static constexpr int kDim = Layout::kDim;
   using StateVec = Vec<S, kDim>;
   using StateCov = Mat<S, kDim, kDim>;
@@ -157,11 +158,16 @@ class PlanarEkf {
         if (keep_bias && std::isfinite(bias_keep(Layout::gyroBias(i))))
           x_(Layout::gyroBias(i)) = bias_keep(Layout::gyroBias(i));
       }
-      if constexpr (kScale) {
+      if constexpr (kCalib) {
         if (scaleEstimated(i)) {
           P_(Layout::gyroScale(i), Layout::gyroScale(i)) = sq(params_.sigma0_gyro_scale);
           if (keep_bias && std::isfinite(bias_keep(Layout::gyroScale(i))))
             x_(Layout::gyroScale(i)) = bias_keep(Layout::gyroScale(i));
+        }
+        if (offsetEstimated(i)) {
+          P_(Layout::accelOffset(i), Layout::accelOffset(i)) = sq(params_.sigma0_accel_offset_m_s2);
+          if (keep_bias && std::isfinite(bias_keep(Layout::accelOffset(i))))
+            x_(Layout::accelOffset(i)) = bias_keep(Layout::accelOffset(i));
         }
       }
       mag_ref_[i] = MagReference<N, S>{};
@@ -238,10 +244,13 @@ class PlanarEkf {
       for (int i = 0; i < N; ++i)
         P_(Layout::gyroBias(i), Layout::gyroBias(i)) += sq(params_.gyro_bias_rw_rad_s_sqrt_s) * dt_s;
     if (params_.sensors.mag_model == MagModel::kFieldState) growFieldVariance(dt_s);
-    if constexpr (kScale)
-      for (int i = 0; i < N; ++i)
+    if constexpr (kCalib)
+      for (int i = 0; i < N; ++i) {
         if (scaleEstimated(i))
           P_(Layout::gyroScale(i), Layout::gyroScale(i)) += sq(params_.gyro_scale_rw_per_sqrt_s) * dt_s;
+        if (offsetEstimated(i))
+          P_(Layout::accelOffset(i), Layout::accelOffset(i)) += sq(params_.accel_offset_rw_m_s2_sqrt_s) * dt_s;
+      }
     clampJoints();
     checkHealth();
   }
@@ -252,6 +261,7 @@ class PlanarEkf {
     clearNis();
     const bool collecting = ss.rest_zeroing && !rest_.done && restStep(s);
     std::array<bool, N> gyro_ok{}, accel_ok{};
+    std::array<bool, N> from_bno{};  // the reading is the BNO055's (its offset state applies)
     Vec<S, N> gyro_z = Vec<S, N>::Zero();
     std::array<Vec2<S>, N> accel_xy{};
     S accel_var[N];
@@ -264,6 +274,7 @@ class PlanarEkf {
       if (gyro_ok[i]) gyro_z(i) = r.row(2).dot(s.gyro_rad_s[i]);
       if (accel_ok[i]) {
         accel_xy[i] = (r * s.accel_m_s2[i]).template head<2>() - params_.accel_offset_link_m_s2[i];
+        from_bno[i] = true;
       } else if (ss.use_highg && (s.flags[i] & kSampleHighg) &&
                  usable(true, s.highg_m_s2[i], coeffs_.highg_sat_m_s2)) {
         // the BNO055 saturated (or is missing): the high-g part on the same mount stands in
@@ -281,7 +292,7 @@ class PlanarEkf {
       if (fuse<N>(meas_n_, UpdateKind::kGyro)) status_ |= kStatusGyroUsed;
     }
     if (ss.accel && any(accel_ok) && !collecting) {
-      if (accelMeasurement<N, S>(params_, coeffs_.chain, x_, accel_xy, accel_ok, meas_n_, accel_var)) {
+      if (accelMeasurement<N, S>(params_, coeffs_.chain, x_, accel_xy, accel_ok, meas_n_, accel_var, &from_bno)) {
         if (fuse<N>(meas_n_, UpdateKind::kAccel)) status_ |= kStatusAccelUsed;
       } else {
         status_ |= kStatusUpdateRejected;
@@ -323,9 +334,12 @@ class PlanarEkf {
     }
     Mat<S, M, kDim> kt = pht.transpose();  // K^T = S^{-1} H P
     choleskySolveInPlace<S, M, kDim>(l, kt);
-    if constexpr (kScale)
-      if (scale_hold_s_ > S(0))  // scale states held: zero gain (the Joseph form below holds for any K)
-        for (int i = 0; i < N; ++i) kt.col(Layout::gyroScale(i)).setZero();
+    if constexpr (kCalib)
+      if (scale_hold_s_ > S(0))  // calibration states held: zero gain (the Joseph form below holds for any K)
+        for (int i = 0; i < N; ++i) {
+          kt.col(Layout::gyroScale(i)).setZero();
+          kt.col(Layout::accelOffset(i)).setZero();
+        }
     Mat<S, M, 1> siy = m.y;
     choleskySolveInPlace<S, M, 1>(l, siy);
     nis_[int(kind)] += m.y.dot(siy.col(0));  // y^T S^{-1} y, summed over this step's updates
@@ -392,7 +406,10 @@ class PlanarEkf {
   static S sq(S v) { return v * v; }
   S scale_hold_s_ = S(0);  // time left in which the scale states are held
   bool scaleEstimated(int i) const {
-    return kScale && params_.sensors.estimate_gyro_scale && (i > 0 || params_.sensors.gyro_scale_base_link);
+    return kCalib && params_.sensors.estimate_gyro_scale && (i > 0 || params_.sensors.gyro_scale_base_link);
+  }
+  bool offsetEstimated(int i) const {
+    return kCalib && params_.sensors.estimate_accel_offset && (i > 0 || params_.sensors.accel_offset_base_link);
   }
   template <int M>
   static int countRows(const Measurement<S, M, kDim>& m) {
@@ -636,6 +653,13 @@ class PlanarEkf {
         x_(Layout::gyroBias(i)) = S(0);
       x_(Layout::angle(i)) = params_.links[i].q0_rad;
       x_(Layout::rate(i)) = S(0);
+      if constexpr (kCalib)
+        if (offsetEstimated(i)) {  // the rest's mean is now in the offsets: the state is what changes after it
+          x_(Layout::accelOffset(i)) = S(0);
+          zeroRowCol(Layout::accelOffset(i));
+          P_(Layout::accelOffset(i), Layout::accelOffset(i)) =
+              sq(params_.accel_noise_m_s2) / n + sq(params_.sigma_rest_accel_offset_m_s2);
+        }
       if (rest_mag_count_[i] > 0) {
         rest_.mag_mean_link_uT[i] = rest_sum_mag_[i] / S(rest_mag_count_[i]);
         if (params_.sensors.mag_model == MagModel::kInitialReference) {

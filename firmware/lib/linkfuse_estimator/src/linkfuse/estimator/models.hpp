@@ -63,7 +63,7 @@ inline void gyroMeasurement(const Params<N, S>& p, const Vec<S, D>& x,
     m.R(i, i) = var;
     if (!use[i]) continue;
     S gain = S(1);
-    if constexpr (L::kHasScale) {
+    if constexpr (L::kHasCalib) {
       gain += x(L::gyroScale(i));
       m.H(i, L::gyroScale(i)) = omega;
     }
@@ -116,13 +116,21 @@ inline void addProjectedAccel(const Params<N, S>& p, int k, const Vec2<S>& pos_l
 // R = G diag(sigma_k^2) G^T, built in full (sigma_k: the accelerometer IMU k's reading came
 // from: the BNO055's, or the high-g part's when the BNO055 saturated). ω's sign is not
 // observable here (H -> 0 as ω -> 0). Returns false if the dynamics could not be evaluated.
+// With the calibration states, IMU k's reading (where offset_state[k]: the BNO055's) is first
+// corrected by its offset along the link, a_k,x - b_k, so H(i, b_i) = 1, H(i, b_{i-1}) = -cos q_i.
 template <int N, typename S, int D>
 inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S>& cf,
                              const Vec<S, D>& x,
-                             const std::array<Vec2<S>, N>& a_link_m_s2,
+                             const std::array<Vec2<S>, N>& a_raw_link_m_s2,
                              const std::array<bool, N>& imu_ok,
-                             Measurement<S, N, D>& m, const S* var_per_imu = nullptr) {
+                             Measurement<S, N, D>& m, const S* var_per_imu = nullptr,
+                             const std::array<bool, N>* offset_state = nullptr) {
   using L = LayoutOfDim<N, D>;
+  std::array<Vec2<S>, N> a_link_m_s2 = a_raw_link_m_s2;
+  if constexpr (L::kHasCalib)
+    if (offset_state)
+      for (int k = 0; k < N; ++k)
+        if ((*offset_state)[k]) a_link_m_s2[k].x() -= x(L::accelOffset(k));
   const Vec<S, N> q = x.template segment<N>(L::kAngle);
   const Vec<S, N> qd = x.template segment<N>(L::kRate);
   const Vec<S, N> th = cumulative<N, S>(q);
@@ -184,6 +192,11 @@ inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S
       m.H(i, L::angle(k)) += dq(k);
       m.H(i, L::rate(k)) += dqd(k);
     }
+    if constexpr (L::kHasCalib)
+      if (offset_state) {  // - d pseudo / d b
+        if ((*offset_state)[i]) m.H(i, L::accelOffset(i)) = S(1);
+        if (i > 0 && (*offset_state)[i - 1]) m.H(i, L::accelOffset(i - 1)) = -std::cos(q(i));
+      }
   }
   Vec<S, 2 * N> w;
   for (int k = 0; k < N; ++k) w(2 * k) = w(2 * k + 1) = var_per_imu ? var_per_imu[k] : var;

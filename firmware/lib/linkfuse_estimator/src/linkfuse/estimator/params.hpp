@@ -59,6 +59,12 @@ struct SensorSet {
   // Link 1's DMF row sees the base's own acceleration (the others difference it away): after an
   // impact the sled's rebound would be learned as link 1's scale error. Off: k_g1 stays at 0.
   bool gyro_scale_base_link = false;
+  // Accelerometer offset states along the links (b_a, link frame x): the DMF row of link i reads
+  // a_i,x - cos(q_i) a_{i-1},x - ..., so an offset there is a rate error of b / (2 l omega); the
+  // rows see b_a through every swing whose omega^2 changes. Link 1's, like its scale, would learn
+  // the sled's own acceleration: off unless accel_offset_base_link.
+  bool estimate_accel_offset = false;
+  bool accel_offset_base_link = false;
   // Adaptive rate noise: a gyro innovation beyond rate_inflation_sigma standard deviations means
   // the process model missed something (the stopper impact, a joint-stop hit); the rate variance
   // is raised until the innovation is within that bound, so the jump goes into the rates and not
@@ -114,6 +120,10 @@ struct Params {
   S torque_psd_N2m2s = S(2e-3);
   S gyro_bias_rw_rad_s_sqrt_s = S(1e-4);  // bias random walk
   S gyro_scale_rw_per_sqrt_s = S(1e-5);   // scale-factor random walk (temperature drift)
+  // Accelerometer offset along the link: BNO055 (BMA280 core) zero-g offset temperature drift
+  // +-1 mg/K typ. (datasheet Table 3-4); at a few kelvin per hour of warm-up that is ~1e-5
+  // m/s^2/s, taken as a random walk with a generous 1e-3 m/s^2/sqrt(s).
+  S accel_offset_rw_m_s2_sqrt_s = S(1e-3);
 
   // Prior / reset covariance.
   S sigma0_angle_rad = S(5.0 * M_PI / 180.0);
@@ -121,9 +131,16 @@ struct Params {
   S sigma0_gyro_bias_rad_s = S(1.0 * M_PI / 180.0);  // BNO055 zero-rate offset is +-1 deg/s
   // BNO055 (BMG160 core) sensitivity tolerance +-1 % typ. (datasheet Table 3-5), as 1 sigma.
   S sigma0_gyro_scale = S(0.01);
+  // BNO055 zero-g offset +-80 mg typ. (datasheet Table 3-4), taken as 2 sigma: the prior without
+  // a rest phase. After one the mean is in accel_offset_link_m_s2 and the state's variance is the
+  // rest mean's (accel_noise^2 / n) plus sigma_rest_accel_offset^2 for what the rest cannot see
+  // (the pose on the stops is known to ~1 deg: a tilt couples a fraction of g into the plane).
+  S sigma0_accel_offset_m_s2 = S(0.4);
+  S sigma_rest_accel_offset_m_s2 = S(0.02);
   // After a model-error event (a rate inflation or an innovation-gate rejection: an impact or a
-  // joint-stop hit) the scale states are held for this long (Schmidt: their gain is zero, the
-  // covariance stays consistent), so impact transients are not learned as scale errors.
+  // joint-stop hit) the calibration states (scales, accelerometer offsets) are held for this long
+  // (Schmidt: their gain is zero, the covariance stays consistent), so impact transients are not
+  // learned as calibration errors.
   S scale_hold_s = S(0.3);
 
   // Field-state magnetometer model (MagModel::kFieldState): the field heading's variance grows
