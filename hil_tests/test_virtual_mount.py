@@ -75,7 +75,9 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
         # The fusion node's rig model over CAN before the run (the demo's tuned process noise), and
         # an impossible value refused.
         rig_model = {"TORQUE_PSD_N2M2S": 0.001, "L2_MASS_KG": 0.54, "L1_DAMPING_N_M_S": 0.0002,
-                     "L2_IMU_X_M": 0.25}  # the simulated rig's values where they differ from the defaults
+                     "L2_IMU_X_M": 0.25,  # the simulated rig's values where they differ from the defaults
+                     # and filter options: the field-state magnetometer model and the calibration states
+                     "MAG_MODEL": 3, "FIELD_VAR_PER_M": 0.5, "GYRO_SCALE": 1, "ACCEL_OFFSET": 1}
         res = set_config(bus, decoder, 1, {**rig_model, "L1_INERTIA_KG_M2": -1.0})
         assert res == {**{k: "OK" for k in rig_model}, "L1_INERTIA_KG_M2": "BAD_ARGUMENT"}
         threading.Timer(2.5, lambda: send_command(bus, decoder, "SET_RATE", token=9, arg=500)).start()
@@ -89,8 +91,9 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
         st = summary["loss"][key]
         assert (st["samples"], st["lost"], st["duplicates"]) == (ticks, 0, 0)
     assert summary["state_samples"] == ticks
-    # STATE vs the simulated truth (the fusion node's filter: DMF + coupled pair + rest zeroing with
-    # the compiled-in thesis-rig parameters, i.e. without the mounts' 40 g, untuned): <= 3 deg RMSE
+    # STATE vs the simulated truth (the fusion node's filter: DMF + coupled pair + rest zeroing +
+    # field state + calibration states with the compiled-in thesis-rig parameters and the values
+    # set above, i.e. without the mounts' 40 g, untuned): <= 3 deg RMSE
     st = load_table(tmp_path / "s", "state")
     order = np.argsort(st["time_us"])
     q = np.stack([st["angle_0"][order], st["angle_1"][order]], axis=1)
@@ -111,8 +114,9 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
     assert rigcheck.check_static_noise(session, 0.05, 0.45) == []
     assert rigcheck.check_swing(session, 1.1, 1.8) == []
     # The firmware's filter re-run offline on the recorded RAW (double precision, the firmware's
-    # compiled-in defaults, the node's sensor set, the process noise set over CAN above) reproduces
-    # the node's STATE (single precision on the mount); the rig model comes from the manifest.
+    # compiled-in defaults, the node's sensor set with the options set over CAN above, the process
+    # noise) reproduces the node's STATE (single precision on the mount); the rig model comes from
+    # the manifest.
     r = refuse(session)
     diff = np.degrees(r.q_filter - r.q_onboard)
     assert np.all(np.sqrt(np.mean(diff ** 2, axis=0)) < 0.01) and np.all(np.abs(diff).max(axis=0) < 0.05), diff

@@ -110,16 +110,31 @@ NODE_METHOD = "proposed+rest+arn"
 _RIG_LINK_FIELDS = ("length_m", "mass_kg", "com_m", "inertia_kg_m2", "damping_N_m_s", "q0_rad", "q_min_rad",
                     "q_max_rad")
 _RIG_GLOBAL = {"GYRO_NOISE_RAD_S": ("gyro_noise_rad_s",), "ACCEL_NOISE_M_S2": ("accel_noise_m_s2",),
-               "MAG_NOISE_UT": ("mag_noise_uT", "mag_b_noise_uT"), "TORQUE_PSD_N2M2S": ("torque_psd_N2m2s",)}
+               "MAG_NOISE_UT": ("mag_noise_uT", "mag_b_noise_uT"), "TORQUE_PSD_N2M2S": ("torque_psd_N2m2s",),
+               "FIELD_VAR_PER_M": ("field_heading_var_per_m",)}
+# The node's filter options that switch the sensor set (RigModel::apply): key -> (switch, codes).
+MAG_MODEL_CODES = ("none", "initial", "previous", "field")  # the DBC's MAG_MODEL values 0..3
+_RIG_OPTIONS = {"MAG_MODEL": ("mag_model", MAG_MODEL_CODES), "GYRO_SCALE": ("estimate_gyro_scale", (False, True)),
+                "ACCEL_OFFSET": ("estimate_accel_offset", (False, True))}
 
 
-def apply_rig_model(params: dict, rig_model: dict[str, float]) -> dict:
+def apply_rig_model(params: dict, rig_model: dict[str, float], options: bool = True) -> dict:
     """Applies the fusion node's rig model as set with `linkfuse configure` (SET_CONFIG key names:
-    L1_LENGTH_M, ..., TORQUE_PSD_N2M2S) to filter parameters, the way the node does
-    (RigModel::apply in firmware/lib/linkfuse_app): the magnetometers sit beside the IMU."""
+    L1_LENGTH_M, ..., TORQUE_PSD_N2M2S, and the filter options MAG_MODEL, FIELD_VAR_PER_M,
+    GYRO_SCALE, ACCEL_OFFSET) to filter parameters, the way the node does (RigModel::apply in
+    firmware/lib/linkfuse_app): the magnetometers sit beside the IMU, the options change the
+    sensor set already in params. options=False leaves the sensor set alone (a method chosen
+    explicitly for a re-fusion)."""
     p = json.loads(json.dumps(params, default=float))
     for key, value in rig_model.items():
         value = float(value)
+        if key in _RIG_OPTIONS:
+            name, codes = _RIG_OPTIONS[key]
+            if not (value.is_integer() and 0 <= value < len(codes)):
+                raise ValueError(f"rig model: {key} = {value:g}, want one of 0..{len(codes) - 1}")
+            if options:
+                p["sensors"] = {**p.get("sensors", {}), name: codes[int(value)]}
+            continue
         if key in _RIG_GLOBAL:
             for name in _RIG_GLOBAL[key]:
                 p[name] = value

@@ -97,6 +97,29 @@ def test_rig_model_applies_to_filter_parameters_like_the_node():
     with pytest.raises(ValueError, match="unknown key L1_COLOUR"):
         apply_rig_model(_core.default_params(2), {"L1_COLOUR": 1})
     keys = config_keys(BatchDecoder())
-    rig_keys = [k for k in keys if k[:1] == "L" and k[1:2].isdigit()] + ["GYRO_NOISE_RAD_S", "ACCEL_NOISE_M_S2",
-                                                                       "MAG_NOISE_UT", "TORQUE_PSD_N2M2S"]
-    apply_rig_model(_core.default_params(2), {k: 0.1 for k in rig_keys})  # every DBC rig key is known here
+    options = ("MAG_MODEL", "GYRO_SCALE", "ACCEL_OFFSET")
+    rig_keys = {k: (1.0 if k in options else 0.1) for k, v in keys.items() if v >= 48}
+    assert set(options) | {"FIELD_VAR_PER_M", "TORQUE_PSD_N2M2S", "L2_IMU_Y_M"} <= set(rig_keys)
+    apply_rig_model(_core.default_params(2), rig_keys)  # every DBC rig key is known here
+
+
+def test_filter_options_switch_the_sensor_set_like_the_node():
+    """MAG_MODEL / FIELD_VAR_PER_M / GYRO_SCALE / ACCEL_OFFSET change the node's sensor set (the
+    rest of it is kept); a code outside its set is refused; options=False (a method asked for
+    explicitly) leaves the sensor set alone."""
+    from linkfuse import _core
+    from linkfuse.fusion import NODE_METHOD, SENSOR_SETS, apply_rig_model, make_filter
+
+    base = _core.default_params(2)
+    base["sensors"] = {**base["sensors"], **SENSOR_SETS[NODE_METHOD]}
+    p = apply_rig_model(base, {"MAG_MODEL": 3, "FIELD_VAR_PER_M": 0.5, "GYRO_SCALE": 0, "ACCEL_OFFSET": 1})
+    s = p["sensors"]
+    assert (s["mag_model"], s["estimate_gyro_scale"], s["estimate_accel_offset"]) == ("field", False, True)
+    assert s["rest_zeroing"] and s["adaptive_rate_noise"] and s["mag_source"] == "pair"
+    assert p["field_heading_var_per_m"] == 0.5
+    assert make_filter(p).dim == 12  # the calibration build, as on the node
+    kept = apply_rig_model(base, {"MAG_MODEL": 1, "ACCEL_OFFSET": 1}, options=False)
+    assert kept["sensors"] == base["sensors"]
+    for bad in ({"MAG_MODEL": 4}, {"MAG_MODEL": 1.5}, {"GYRO_SCALE": 2}, {"ACCEL_OFFSET": -1}):
+        with pytest.raises(ValueError, match="want one of"):
+            apply_rig_model(base, bad)

@@ -330,6 +330,9 @@ TEST_CASE("the rig model's SET_CONFIG keys are the DBC's arg2 values") {
   RigModel r = RigModel::thesisRig();
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_GYRO_NOISE_RAD_S_CHOICE) == &r.gyro_noise_rad_s);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_TORQUE_PSD_N2_M2_S_CHOICE) == &r.torque_psd_N2m2s);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE) == &r.mag_model);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE) == &r.accel_offset);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE + 1) == nullptr);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L1_LENGTH_M_CHOICE) == &r.link[0].length_m);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L1_IMU_Y_M_CHOICE) == &r.link[0].imu_y_m);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L2_Q0_RAD_CHOICE) == &r.link[1].q0_rad);
@@ -369,4 +372,57 @@ TEST_CASE("the fusion node's rig model is set over CAN, checked, hashed, stored 
   CHECK(again.config().rig.link[1].length_m == 0.31f);
   CHECK(again.filter().params().links[1].length_m == 0.31f);
   CHECK(again.config().hash() == r.node.config().hash());
+}
+
+TEST_CASE("the fusion node's filter options are set over CAN: magnetometer model and calibration states") {
+  // GIVEN a fusion node with the defaults (proposed + rest + arn: previous-step reference, no
+  // calibration states)  WHEN MAG_MODEL, FIELD_VAR_PER_M, GYRO_SCALE and ACCEL_OFFSET are set
+  // THEN the filter runs with them; codes outside their sets are refused and change nothing.
+  Rig r;
+  r.node.begin();
+  command(r, proto::Opcode::kSetConfig, floatBits(1.0f), NodeConfig::kFusion);
+  const auto& s0 = r.node.filter().params().sensors;
+  CHECK(s0.mag_model == est::MagModel::kPreviousStep);
+  CHECK_FALSE(s0.estimate_gyro_scale);
+  CHECK_FALSE(s0.estimate_accel_offset);
+  CHECK(s0.rest_zeroing);
+  CHECK(s0.adaptive_rate_noise);
+  const struct {
+    std::uint16_t key;
+    float value;
+  } ok[] = {{LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE, 3.0f},
+            {LINKFUSE_CAN_COMMAND_ARG2_FIELD_VAR_PER_M_CHOICE, 0.5f},
+            {LINKFUSE_CAN_COMMAND_ARG2_GYRO_SCALE_CHOICE, 1.0f},
+            {LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE, 1.0f}};
+  for (const auto& k : ok) {
+    command(r, proto::Opcode::kSetConfig, floatBits(k.value), k.key);
+    CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
+  }
+  const auto& p = r.node.filter().params();
+  CHECK(p.sensors.mag_model == est::MagModel::kFieldState);
+  CHECK(p.field_heading_var_per_m == 0.5f);
+  CHECK(p.sensors.estimate_gyro_scale);
+  CHECK(p.sensors.estimate_accel_offset);
+  CHECK(p.sensors.mag_source == est::MagSource::kCoupledPair);  // the rest of the sensor set is kept
+  CHECK(p.sensors.rest_zeroing);
+  // the states are live: link 2's calibration states have prior variance
+  CHECK(r.node.filter().P()(FusionFilter::Layout::gyroScale(1), FusionFilter::Layout::gyroScale(1)) > 0.0f);
+  CHECK(r.node.filter().P()(FusionFilter::Layout::accelOffset(1), FusionFilter::Layout::accelOffset(1)) > 0.0f);
+  const struct {
+    std::uint16_t key;
+    float value;
+  } bad[] = {{LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE, 4.0f},
+             {LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE, 1.5f},
+             {LINKFUSE_CAN_COMMAND_ARG2_FIELD_VAR_PER_M_CHOICE, -0.1f},
+             {LINKFUSE_CAN_COMMAND_ARG2_GYRO_SCALE_CHOICE, 2.0f},
+             {LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE, -1.0f}};
+  for (const auto& k : bad) {
+    command(r, proto::Opcode::kSetConfig, floatBits(k.value), k.key);
+    CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));
+  }
+  CHECK(r.node.config().rig.mag_model == 3.0f);
+  CHECK(r.node.config().rig.gyro_scale == 1.0f);
+  // back to the initial reference: the option is a plain setting, not a latch
+  command(r, proto::Opcode::kSetConfig, floatBits(1.0f), LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE);
+  CHECK(r.node.filter().params().sensors.mag_model == est::MagModel::kInitialReference);
 }

@@ -108,9 +108,11 @@ def refuse(session: str | Path, params: dict | None = None, method: str | None =
     if rig_model is None:
         man = Path(session) / "manifest.json"
         rig_model = ((json.loads(man.read_text()).get("rig") or {}).get("rig_model") if man.exists() else None)
-    if rig_model:  # what `linkfuse configure` set on the node, recorded with the capture's --rig
-        p = apply_rig_model(p, rig_model)
+    # The node's order (Node::setupFilter): its sensor set, then the rig model with its options. A
+    # method asked for explicitly keeps its own sensor set.
     p["sensors"] = {**p["sensors"], **SENSOR_SETS[method or NODE_METHOD]}
+    if rig_model:  # what `linkfuse configure` set on the node, recorded with the capture's --rig
+        p = apply_rig_model(p, rig_model, options=method is None)
     for k, v in (tuning or {}).items():
         p[k] = v
     if calibration:

@@ -101,6 +101,10 @@ extern "C" {
 #define LINKFUSE_CAN_COMMAND_ARG2_ACCEL_NOISE_M_S2_CHOICE (49u)
 #define LINKFUSE_CAN_COMMAND_ARG2_MAG_NOISE_UT_CHOICE (50u)
 #define LINKFUSE_CAN_COMMAND_ARG2_TORQUE_PSD_N2_M2_S_CHOICE (51u)
+#define LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE (52u)
+#define LINKFUSE_CAN_COMMAND_ARG2_FIELD_VAR_PER_M_CHOICE (53u)
+#define LINKFUSE_CAN_COMMAND_ARG2_GYRO_SCALE_CHOICE (54u)
+#define LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE (55u)
 #define LINKFUSE_CAN_COMMAND_ARG2_L1_LENGTH_M_CHOICE (64u)
 #define LINKFUSE_CAN_COMMAND_ARG2_L1_MASS_KG_CHOICE (65u)
 #define LINKFUSE_CAN_COMMAND_ARG2_L1_COM_M_CHOICE (66u)
@@ -1513,7 +1517,7 @@ struct linkfuse_can_raw_frag_t {
 /**
  * Signals in message COMMAND.
  *
- * Host to node (id = 0x600 + node, node 0 = all). Configuration changes are refused while streaming. SET_CONFIG: arg2 = key (the arg2 value table: node settings 1-7, the fusion node's rig model 48-51 and per chain link L1_* from 64, L2_* from 96), arg = value (IEEE-754 float32 bits); other opcodes leave arg2 0.
+ * Host to node (id = 0x600 + node, node 0 = all). Configuration changes are refused while streaming. SET_CONFIG: arg2 = key (the arg2 value table: node settings 1-7, the fusion node's rig model 48-51, its filter options 52-55 (MAG_MODEL 0 none, 1 initial reference, 2 previous step, 3 field state; FIELD_VAR_PER_M rad^2/m; GYRO_SCALE and ACCEL_OFFSET 0 off, 1 on) and per chain link L1_* from 64, L2_* from 96), arg = value (IEEE-754 float32 bits); other opcodes leave arg2 0.
  *
  * All signal values are as on the CAN bus.
  */

@@ -14,7 +14,7 @@ namespace linkfuse::app {
 
 struct ConfigBlob {
   static constexpr std::uint32_t kMagic = 0x4C464346u;  // "LFCF"
-  static constexpr std::uint16_t kVersion = 3;           // 2: timing_master; 3: the rig model
+  static constexpr std::uint16_t kVersion = 4;  // 2: timing_master; 3: the rig model; 4: its filter options
 
   std::uint32_t magic = 0;
   std::uint16_t version = 0;

@@ -41,6 +41,10 @@ RigModel RigModel::thesisRig() {
   r.accel_noise_m_s2 = p.accel_noise_m_s2;
   r.mag_noise_uT = p.mag_noise_uT;
   r.torque_psd_N2m2s = p.torque_psd_N2m2s;
+  r.mag_model = float(est::MagModel::kPreviousStep);
+  r.field_var_per_m = p.field_heading_var_per_m;
+  r.gyro_scale = 0.0f;
+  r.accel_offset = 0.0f;
   return r;
 }
 
@@ -56,6 +60,9 @@ bool RigModel::valid() const {
 #define X(f) ok = ok && std::isfinite(f) && f > 0.0f;
   LF_RIG_GLOBAL_FIELDS(X)
 #undef X
+  const auto oneOf = [](float v, int hi) { return v >= 0.0f && v <= float(hi) && v == float(int(v)); };
+  ok = ok && oneOf(mag_model, int(est::MagModel::kFieldState)) && oneOf(gyro_scale, 1) && oneOf(accel_offset, 1);
+  ok = ok && std::isfinite(field_var_per_m) && field_var_per_m >= 0.0f;
   return ok;
 }
 
@@ -64,6 +71,7 @@ float* RigModel::field(std::uint16_t key) {
     int k = key - kGlobalKeyBase;
 #define X(f) if (k-- == 0) return &f;
     LF_RIG_GLOBAL_FIELDS(X)
+    LF_RIG_OPTION_FIELDS(X)
 #undef X
     return nullptr;
   }
@@ -99,6 +107,11 @@ void RigModel::apply(est::Params<kChainLinks, float>& p) const {
   p.mag_noise_uT = mag_noise_uT;
   p.mag_b_noise_uT = mag_noise_uT;
   p.torque_psd_N2m2s = torque_psd_N2m2s;
+  // Options (valid() checked the codes); the sensor set is Node::setupFilter's.
+  p.sensors.mag_model = est::MagModel(int(mag_model));
+  p.field_heading_var_per_m = field_var_per_m;
+  p.sensors.estimate_gyro_scale = gyro_scale != 0.0f;
+  p.sensors.estimate_accel_offset = accel_offset != 0.0f;
 }
 
 std::uint32_t NodeConfig::hash() const {
@@ -150,11 +163,13 @@ void Node::begin(std::uint8_t reset_cause) {
 
 void Node::setupFilter() {
   auto p = est::sledRigParams<kChainLinks, float>();
-  cfg_.rig.apply(p);
-  // host: linkfuse.fusion.NODE_METHOD ("proposed+rest+arn") names this sensor set
+  // host: linkfuse.fusion.NODE_METHOD ("proposed+rest+arn") names this sensor set; the rig
+  // model's options (magnetometer model, calibration states) then change it, as
+  // linkfuse.fusion.node_sensor_set does on the host
   p.sensors = est::proposedSensorSet();
   p.sensors.rest_zeroing = true;
   p.sensors.adaptive_rate_noise = true;
+  cfg_.rig.apply(p);
   ekf_.setup(p);
   for (bool& h : have_) h = false;
 }

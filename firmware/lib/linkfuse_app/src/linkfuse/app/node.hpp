@@ -23,6 +23,14 @@ constexpr std::uint8_t kFwMajor = 0, kFwMinor = 1, kFwPatch = 0;
 #define LF_RIG_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q0_rad) X(q_min_rad) X(q_max_rad) X(imu_x_m) X(imu_y_m)
 #define LF_RIG_GLOBAL_FIELDS(X) X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(torque_psd_N2m2s)
+// The filter's options (keys after the rig-wide fields): the magnetometer model (0 none, 1 initial
+// reference, 2 previous step, 3 field state), the field state's heading variance per metre, and the
+// self-calibration states (0 off, 1 on). Defaults: host linkfuse.fusion.NODE_METHOD.
+#define LF_RIG_OPTION_FIELDS(X) X(mag_model) X(field_var_per_m) X(gyro_scale) X(accel_offset)
+
+// The fusion node's filter: compiled with the self-calibration states (12 states for the two-link
+// rig; they cost nothing in accuracy when off, and ~2x the 8-state filter's time, README).
+using FusionFilter = est::PlanarEkf<kChainLinks, float, true>;
 
 struct RigLink {
 #define X(f) float f = 0.0f;
@@ -34,6 +42,7 @@ struct RigModel {
   RigLink link[kChainLinks];
 #define X(f) float f = 0.0f;
   LF_RIG_GLOBAL_FIELDS(X)
+  LF_RIG_OPTION_FIELDS(X)
 #undef X
   // SET_CONFIG keys (= the DBC's arg2 values; a native test checks the generated defines).
   static constexpr std::uint16_t kGlobalKeyBase = 48, kLinkKeyBase = 64, kLinkKeyStride = 32;
@@ -153,7 +162,7 @@ class Node {
   bool streaming() const { return streaming_; }
   const proto::Status& status() const { return status_; }
   bool rebootRequested() const { return reboot_requested_; }
-  const est::PlanarEkf<kChainLinks, float>& filter() const { return ekf_; }
+  const FusionFilter& filter() const { return ekf_; }
   // Fusion steps taken with a chain link missing (its mount silent for a tick): the filter
   // predicts through and uses the links that did report.
   std::uint32_t incompleteSteps() const { return incomplete_steps_; }
@@ -182,7 +191,7 @@ class Node {
   bool synced_ = false;
   std::uint32_t boot_us_ = 0;
   // Fusion: the newest sample of each chain link, and whether it is new since the last step.
-  est::PlanarEkf<kChainLinks, float> ekf_{};
+  FusionFilter ekf_{};
   est::Sample<kChainLinks, float> pending_{};
   bool have_[kChainLinks] = {};
   std::uint32_t last_fused_us_ = 0;
