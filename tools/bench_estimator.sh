@@ -5,12 +5,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PIO=${PIO_OFFLINE_PIO:-pio}
-"$PIO" run -e native_bench -t exec | sed -n '/^linkfuse estimator step/,/^N6d/p'
+"$PIO" run -e native_bench -t exec | sed -n '/^linkfuse estimator step/,/^D12d/p'
 BIN=.pio/build/native_bench/program
 if command -v valgrind >/dev/null 2>&1; then
   echo
   echo "instructions per step (callgrind: (I(2000 steps) - I(1000 steps)) / 1000)"
-  for cfg in N2f N2d N6f N6d; do
+  for cfg in N2f N2d N6f N6d C2f; do
     count() {
       valgrind --tool=callgrind --callgrind-out-file=/dev/null "$BIN" --only "$cfg" --steps "$1" 2>&1 |
         sed -n 's/.*refs: *//p' | tr -d ,

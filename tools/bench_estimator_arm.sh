@@ -40,18 +40,19 @@ python3 - "$OUT" "$TEENSY_HZ" "$FEATHER_HZ" <<'PY'
 import sys
 out, teensy_hz, feather_hz = sys.argv[1], float(sys.argv[2]), float(sys.argv[3])
 def read(name):
-    return {l.split()[0]: float(l.split()[1]) for l in open(f"{out}/{name}.txt") if l[:1] in "NAD" and l.split()[0][-1] in "fd"}
+    return {l.split()[0]: float(l.split()[1]) for l in open(f"{out}/{name}.txt") if l[:1] in "NCAD" and l.split()[0][-1] in "fd"}
 # planar N links: 4N states; 3D chains (rigs/*.toml): 3 DoF + 3 per IMU
 STATES = {"A5": 3 * 5 + 3 * 2, "D12": 3 * 12 + 3 * 5}
 m7, m4 = read("m7"), read("m4")
 boards = [("Teensy 4.1 (M7 600 MHz, CPI 1.0)", m7, 600e6, 1.0, teensy_hz),
           ("Feather M4 CAN (M4F 120 MHz, CPI 1.3)", m4, 120e6, 1.3, feather_hz)]
 print("estimator step: planar N-link (predict + gyro + DMF + coupled-pair magnetometers, every link, every step);")
+print("  C2: the fusion node's build (N = 2, calibration states, field-state magnetometers, all options on)")
 print("  A5 / D12: 3D chain filter for rigs/arm5.toml (5 DoF) / rigs/dummy12.toml (12 DoF), every IMU row every step")
 print(f"{'board':40s} {'config':6s} {'states':>6s} {'instr/step':>11s} {'us/step':>8s} {'rate Hz':>8s} {'share':>7s} {'max Hz':>8s}")
 for name, counts, hz, cpi, rate in boards:
     for cfg, n in counts.items():
         us = n * cpi / hz * 1e6
-        states = STATES.get(cfg[:-1], int(cfg[1:-1] or 0) * 4)
+        states = STATES.get(cfg[:-1], int(cfg[1:-1] or 0) * (6 if cfg[0] == "C" else 4))
         print(f"{name:40s} {cfg:6s} {states:6d} {n:11.0f} {us:8.1f} {rate:8.0f} {us * 1e-6 * rate:7.1%} {1e6 / us:8.0f}")
 PY

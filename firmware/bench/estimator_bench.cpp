@@ -46,13 +46,10 @@ double timedSteps(int steps, bool timed, double* median_ns, Step step, FirstStat
   return checksum;
 }
 
-template <int N, typename S>
+template <int N, typename S, bool kCalib = false>
 double runSteps(int steps, bool timed, double* median_ns) {
-  static PlanarEkf<N, S> ekf;  // static: keeps a 24-state filter off the stack
-  auto p = sledRigParams<N, S>();
-  p.sensors = proposedSensorSet();
-  p.sensors.clamp_joint_limits = false;
-  ekf.setup(p);
+  static PlanarEkf<N, S, kCalib> ekf;  // static: keeps a 24-state filter off the stack
+  ekf.setup(benchParams<N, S, kCalib>());
   const S dt = S(1e-3);
   return timedSteps(
       steps, timed, median_ns, [&](int k) { ekf.step(spinSample<N, S>(k, dt), dt); },
@@ -82,6 +79,7 @@ const Config kConfigs[] = {
     {"N2d", &runSteps<2, double>},
     {"N6f", &runSteps<6, float>},
     {"N6d", &runSteps<6, double>},
+    {"C2f", &runSteps<2, float, true>},
     {"A5f", &runChainSteps<linkfuse::chains::Arm5, float>},
     {"A5d", &runChainSteps<linkfuse::chains::Arm5, double>},
     {"D12f", &runChainSteps<linkfuse::chains::Dummy12, float>},
@@ -92,12 +90,13 @@ const Config kConfigs[] = {
 int statesOf(const char* name) {
   if (name[0] == 'A') return 3 * linkfuse::chains::Arm5::kDof + 3 * linkfuse::chains::Arm5::kImus;
   if (name[0] == 'D') return 3 * linkfuse::chains::Dummy12::kDof + 3 * linkfuse::chains::Dummy12::kImus;
-  return (name[1] - '0') * 4;
+  return (name[1] - '0') * (name[0] == 'C' ? 6 : 4);
 }
 size_t bytesOf(const char* name) {
   const bool f = name[std::strlen(name) - 1] == 'f';
   if (name[0] == 'A') return f ? sizeof(linkfuse::chains::Arm5::Filter<float>) : sizeof(linkfuse::chains::Arm5::Filter<double>);
   if (name[0] == 'D') return f ? sizeof(linkfuse::chains::Dummy12::Filter<float>) : sizeof(linkfuse::chains::Dummy12::Filter<double>);
+  if (name[0] == 'C') return sizeof(PlanarEkf<2, float, true>);
   if (name[1] == '2') return f ? sizeof(PlanarEkf<2, float>) : sizeof(PlanarEkf<2, double>);
   return f ? sizeof(PlanarEkf<6, float>) : sizeof(PlanarEkf<6, double>);
 }
@@ -117,11 +116,12 @@ int main(int argc, char** argv) {
         std::printf("%s %d steps checksum %.6f\n", c.name, steps, c.run(steps, false, nullptr));
         return 0;
       }
-    std::fprintf(stderr, "unknown config %s (N2f N2d N6f N6d A5f A5d D12f D12d)\n", only);
+    std::fprintf(stderr, "unknown config %s (N2f N2d N6f N6d C2f A5f A5d D12f D12d)\n", only);
     return 2;
   }
   std::printf("linkfuse estimator step (planar N links: predict + gyro + DMF + coupled-pair previous-step mag, all\n"
-              "links; A5 / D12: the 3D chain filter for rigs/arm5.toml / rigs/dummy12.toml, every IMU row)\n");
+              "links; C2: the fusion node's build, N = 2 with the calibration states, field-state magnetometers;\n"
+              "A5 / D12: the 3D chain filter for rigs/arm5.toml / rigs/dummy12.toml, every IMU row)\n");
   std::printf("%-6s %8s %14s %12s %12s\n", "config", "states", "median ns/step", "steps/s", "filter bytes");
   for (const auto& c : kConfigs) {
     double median = 0;

@@ -29,6 +29,23 @@ Sample<N, S> spinSample(int k, S dt) {
   return s;
 }
 
+// The planar filters' configuration: the proposed sensor set; with the calibration states (the
+// fusion node's build) every option the node can switch on: field-state magnetometers, gyro scale
+// and accelerometer offset states, adaptive rate noise.
+template <int N, typename S, bool kCalib>
+Params<N, S> benchParams() {
+  auto p = sledRigParams<N, S>();
+  p.sensors = proposedSensorSet();
+  p.sensors.clamp_joint_limits = false;
+  if (kCalib) {
+    p.sensors.mag_model = MagModel::kFieldState;
+    p.sensors.estimate_gyro_scale = true;
+    p.sensors.estimate_accel_offset = true;
+    p.sensors.adaptive_rate_noise = true;
+  }
+  return p;
+}
+
 }  // namespace linkfuse::est
 
 // 3D chains: every IMU reads a spinning, accelerating body (gyro and accelerometer fresh every

@@ -48,13 +48,10 @@ double instructionsPerTick() {
   return 2.0 * n / double(elapsed(t0, t1));
 }
 
-template <int N, typename S>
+template <int N, typename S, bool kCalib = false>
 double instructionsPerStep(double ipt, int blocks) {
-  static PlanarEkf<N, S> ekf;
-  auto p = sledRigParams<N, S>();
-  p.sensors = proposedSensorSet();
-  p.sensors.clamp_joint_limits = false;
-  ekf.setup(p);
+  static PlanarEkf<N, S, kCalib> ekf;
+  ekf.setup(benchParams<N, S, kCalib>());
   const S dt = S(1e-3);
   constexpr int kBlock = 20;
   static double per_step[64];
@@ -110,6 +107,7 @@ int main() {
   std::printf("N2d %.0f\n", instructionsPerStep<2, double>(ipt, 25));
 #endif
   std::printf("N6f %.0f\n", instructionsPerStep<6, float>(ipt, 9));
+  std::printf("C2f %.0f\n", instructionsPerStep<2, float, true>(ipt, 25));  // the fusion node's build
 #if defined(LINKFUSE_BENCH_DOUBLE)
   std::printf("N6d %.0f\n", instructionsPerStep<6, double>(ipt, 9));
 #endif
