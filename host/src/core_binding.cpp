@@ -239,7 +239,10 @@ struct PyFilter {
   }
 
   // A whole recording in C++: arrays (T, N, 3), flags (T, N), dt (T,). Returns x (T, D),
-  // P diagonal (T, D), status (T,), and, with store_covariance, full P (T, D, D).
+  // P diagonal (T, D), status (T,), and, with store_covariance, full P (T, D, D); with
+  // store_smoother also each step's prior (x_prior, P_prior: after predict, with the rate variance
+  // adaptive rate noise added before the gyro update, which is also in rate_inflation (T, N)) and
+  // the transition of [q; qd] (Phi), for the RTS smoother.
   nb::dict runBatch(Arr<const double> g, Arr<const double> a, Arr<const double> ma, Arr<const double> mb,
                     Arr<const uint8_t> fl, Arr<const double> dt, bool store_covariance, bool store_smoother,
                     std::optional<Arr<const double>> highg) {
@@ -262,6 +265,7 @@ struct PyFilter {
     double* xp = store_smoother ? new double[T * D] : nullptr;       // prior mean
     double* pp = store_smoother ? new double[T * D * D] : nullptr;   // prior covariance
     double* phi = store_smoother ? new double[T * D2 * D2] : nullptr;  // transition of [q; qd]
+    double* infl = store_smoother ? new double[T * N] : nullptr;     // rate variance added by arn
     {
       nb::gil_scoped_release release;
       for (size_t k = 0; k < T; ++k) {
@@ -279,6 +283,12 @@ struct PyFilter {
         }
         ekf.update(sampleAt(g.data() + o, a.data() + o, ma.data() + o, mb.data() + o, fl.data() + k * N,
                             hg ? hg + o : nullptr));
+        if (store_smoother)  // the rate variance adaptive rate noise added is part of this step's prior
+          for (int i = 0; i < N; ++i) {
+            const int r = F::Layout::rate(i);
+            infl[k * N + i] = double(ekf.rateInflation()(i));
+            pp[(k * D + r) * D + r] += infl[k * N + i];
+          }
         for (int i = 0; i < D; ++i) {
           x[k * D + i] = double(ekf.x()(i));
           pd[k * D + i] = double(ekf.P()(i, i));
@@ -299,6 +309,7 @@ struct PyFilter {
       out["x_prior"] = nb::ndarray<nb::numpy, double, nb::ndim<2>>(xp, {T, size_t(D)}, own(xp));
       out["P_prior"] = nb::ndarray<nb::numpy, double, nb::ndim<3>>(pp, {T, size_t(D), size_t(D)}, own(pp));
       out["Phi"] = nb::ndarray<nb::numpy, double, nb::ndim<3>>(phi, {T, size_t(D2), size_t(D2)}, own(phi));
+      out["rate_inflation"] = nb::ndarray<nb::numpy, double, nb::ndim<2>>(infl, {T, size_t(N)}, own(infl));
     }
     return out;
   }

@@ -19,9 +19,10 @@ from linkfuse.cli import main as cli_main
 from linkfuse.reference import ReferenceEkf
 
 
-def synthetic(T=3000, seed=0):
+def synthetic(T=3000, seed=0, jump_at=None, jump_rad_s=3.0):
     """Truth from the filter's own process model (numpy reference), gyro and magnetometer readings
-    with the filter's noise model."""
+    with the filter's noise model; jump_at: a step where joint 2's rate jumps by jump_rad_s (an
+    impact the process model does not know)."""
     p = _core.default_params(2)
     p["sensors"] = dict(p["sensors"], accel=False, mag_model="initial", mag_source="single", clamp_joint_limits=False)
     p["torque_psd_N2m2s"] = 2e-3
@@ -36,6 +37,8 @@ def synthetic(T=3000, seed=0):
         W = p["torque_psd_N2m2s"] * Minv @ Minv.T
         Q = np.block([[dt ** 3 / 3 * W, dt ** 2 / 2 * W], [dt ** 2 / 2 * W, dt * W]])
         z = ref.rk4(z, dt) + np.linalg.cholesky(Q + 1e-18 * np.eye(4)) @ rng.normal(size=4)
+        if k == jump_at:
+            z[3] += jump_rad_s
         zs.append(z.copy())
         th = np.cumsum(z[:2])
         w = np.cumsum(z[2:])
@@ -108,3 +111,54 @@ def test_rest_detector_finds_the_latched_phase(demo_dir):
     t = raw["sample_time_us"][sel] * 1e-6
     assert rest[(t > 0.1) & (t < 0.4)].mean() > 0.9   # latched
     assert rest[(t > 1.3) & (t < 1.5)].mean() < 0.1   # swinging
+
+
+def test_rts_smoother_takes_the_adaptive_rate_noise_into_its_priors():
+    """An unannounced rate jump (+8 rad/s on joint 2 at 1.5 s, an impact the process model does not
+    know) with adaptive rate noise: the filter inflates the rate variance at the jump; the priors
+    run_batch stores carry that inflation (rate_inflation), so around the jump the smoother beats
+    the filter on the angles; with the inflation taken out of the priors it does worse."""
+    p, zs, inputs, field = synthetic(T=3000, seed=4, jump_at=1500, jump_rad_s=8.0)
+    p["sigma0_angle_rad"] = 0.01
+    p["sensors"] = dict(p["sensors"], adaptive_rate_noise=True)
+    f = _core.PlanarEkf2(p)
+    for i in range(2):
+        f.set_mag_reference(i, field[0], field[1], 0.0)
+    out = f.run_batch(*inputs, store_smoother=True)
+    infl = out["rate_inflation"]
+    assert infl[1500:1510].max() > 1.0  # the jump was inflated for ...
+    assert (infl[100:1500] > 0).sum() < 20  # ... and white noise beyond 3 sigma only now and then
+    win = slice(1450, 1600)
+    e_f = np.sqrt(np.mean((out["x"][win, :2] - zs[win, :2]) ** 2))
+    xs, _ = rts_smooth(out, 2)
+    e_s = np.sqrt(np.mean((xs[win, :2] - zs[win, :2]) ** 2))
+    blind = dict(out)
+    P_prior = out["P_prior"].copy()
+    for i in range(2):
+        P_prior[:, 2 + i, 2 + i] -= out["rate_inflation"][:, i]
+    blind["P_prior"] = P_prior
+    xb, _ = rts_smooth(blind, 2)
+    e_b = np.sqrt(np.mean((xb[win, :2] - zs[win, :2]) ** 2))
+    assert e_s < 0.8 * e_f, (e_f, e_s)
+    assert e_b > 1.3 * e_s, (e_s, e_b)
+
+
+def test_rts_smoother_does_not_smooth_back_across_the_end_of_the_rest_phase():
+    """Rest zeroing sets pose, biases and offsets at the first motion instead of updating them: the
+    steps before it are smoothed with the rest's data only (as if the recording ended there); the
+    steps after it are smoothed."""
+    from linkfuse.fusion import SENSOR_SETS, filter_inputs, rig_params, make_filter
+    from linkfuse.sim.scenario import sled_run
+
+    r = sled_run(1.43, "uniform", seed=5)
+    p = rig_params(r.rig, r.suite)
+    p["sensors"] = {**p["sensors"], **SENSOR_SETS["proposed+rest+arn"]}
+    out = make_filter(p).run_batch(*filter_inputs(r.raw), store_smoother=True)
+    k_rest = int(np.flatnonzero(out["status"] & _core.STATUS_BITS["rest_zeroed"])[0])
+    assert 400 < k_rest < 600  # the latched rest is the first 0.5 s
+    xs, _ = rts_smooth(out, 2)
+    head = {k: v[:k_rest] for k, v in out.items()}
+    xh, _ = rts_smooth(head, 2)
+    assert np.array_equal(xs[:k_rest], xh)
+    assert np.array_equal(xs[k_rest - 1], out["x"][k_rest - 1, :xs.shape[1]])
+    assert np.abs(xs[k_rest + 1:] - out["x"][k_rest + 1:, :xs.shape[1]]).max() > 1e-4

@@ -25,7 +25,14 @@ from ..fusion import NODE_METHOD, SENSOR_SETS, apply_rig_model, make_filter
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed means and variances of every state but the clones ([q, qd, b_g] and, in the build
-    with scale states, k_g) from run_batch(store_smoother=True)."""
+    with the calibration states, k_g and b_a) from run_batch(store_smoother=True).
+
+    The priors include the rate variance that adaptive rate noise added (run_batch puts it there).
+    A step where the filter set its state instead of updating it (the end of the rest phase: pose,
+    biases and offsets set; a divergence reset) is a restart: nothing is smoothed back across it,
+    the steps before it keep their filtered values."""
+    from .. import _core
+
     m = out["x"].shape[1] - n
     x, P = out["x"][:, :m], out["P"][:, :m, :m]
     xp, Pp, Phi = out["x_prior"][:, :m], out["P_prior"][:, :m, :m], out["Phi"]
@@ -34,7 +41,11 @@ def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     Ps = P.copy()
     F = np.eye(m)
     reg = 1e-15 * np.eye(m)
+    bits = _core.STATUS_BITS
+    restart = (out["status"] & (bits["rest_zeroed"] | bits["reset"])) != 0
     for k in range(T - 2, -1, -1):
+        if restart[k + 1]:
+            continue  # xs[k], Ps[k] stay the filtered ones; the pass goes on from them
         F[: 2 * n, : 2 * n] = Phi[k + 1]
         # C = P F^T Pp^-1, via a solve on the symmetric prior
         C = np.linalg.solve(Pp[k + 1] + reg, F @ P[k]).T

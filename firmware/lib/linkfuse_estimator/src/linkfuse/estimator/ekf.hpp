@@ -208,9 +208,13 @@ class PlanarEkf {
     status_ = 0;
     ++counters_.steps;
     predicted_ = false;
+    rate_inflation_.setZero();
   }
   // d[q; qd]_{k+1} / d[q; qd]_k of the last successful predict (identity before any).
   const Mat<S, Layout::kDyn, Layout::kDyn>& lastTransition() const { return rk4_.Phi; }
+  // What adaptive rate noise added to each rate variance this step, before the gyro update: process
+  // noise the prior read after predict() does not contain (a smoother adds it to that prior).
+  const Vec<S, N>& rateInflation() const { return rate_inflation_; }
   bool predictedThisStep() const { return predicted_; }
 
   // Process model: RK4 of the free chain dynamics, P = Phi P Phi^T + Q on [q; qd], cross terms
@@ -375,6 +379,7 @@ class PlanarEkf {
       const S gain = m.H(i, Layout::rate(i));
       if (!(std::abs(gain) > S(0.5))) continue;
       P_(Layout::rate(i), Layout::rate(i)) += (need - s_ii) / sq(gain);
+      rate_inflation_(i) += (need - s_ii) / sq(gain);
       scale_hold_s_ = params_.scale_hold_s;
       ++counters_.rate_inflations;
       status_ |= kStatusRateInflated;
@@ -734,6 +739,7 @@ class PlanarEkf {
   int rest_mag_count_[N] = {};
   std::uint32_t status_ = 0;
   bool predicted_ = false;
+  Vec<S, N> rate_inflation_ = Vec<S, N>::Zero();
   Counters counters_{};
   S nis_[int(UpdateKind::kCount)] = {};
   int nis_dim_[int(UpdateKind::kCount)] = {};
