@@ -69,7 +69,7 @@ const char* magModelName(MagModel m) {
   X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(mag_b_noise_uT) X(mag_ref_noise_uT) \
   X(gyro_range_rad_s) X(accel_range_m_s2) X(saturation_margin) X(torque_psd_N2m2s)             \
   X(gyro_bias_rw_rad_s_sqrt_s) X(gyro_scale_rw_per_sqrt_s) X(sigma0_gyro_scale) X(scale_hold_s) X(accel_offset_rw_m_s2_sqrt_s) X(sigma0_accel_offset_m_s2) X(sigma_rest_accel_offset_m_s2) X(sigma0_angle_rad) X(sigma0_rate_rad_s) X(sigma0_gyro_bias_rad_s) \
-  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma) X(highg_range_m_s2) X(highg_noise_m_s2) X(field_heading_var_per_m) X(field_heading_rw_rad_sqrt_s) X(field_pair_length_m) X(field_pair_tau_s)
+  X(mag_norm_tolerance) X(mag_gate_inflation) X(max_variance) X(gate_sigma_gyro) X(gate_sigma_accel) X(gate_sigma_mag) X(rest_rate_threshold_rad_s) X(rate_inflation_sigma) X(highg_range_m_s2) X(highg_noise_m_s2) X(field_heading_var_per_m) X(field_heading_rw_rad_sqrt_s) X(field_pair_length_m) X(field_pair_tau_s) X(joint_limit_sigma_rad)
 #define LF_LINK_FIELDS(X) \
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q_min_rad) X(q_max_rad) X(q0_rad)
 // SensorSet's switches (mag_model and mag_source are strings, handled apart).

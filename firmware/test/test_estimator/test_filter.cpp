@@ -559,6 +559,47 @@ TEST_CASE("joint clamping keeps angles inside configured limits and reports it")
   CHECK(ekf.counters().clamps > 0);
 }
 
+TEST_CASE("soft joint limits: an angle past its stop is measured at the stop, with the covariance updated") {
+  // GIVEN link 1 resting on its stop (gyros read zero) and an estimate 3 deg past the stop
+  // WHEN joint_limit_sigma_rad > 0  THEN every step past the stop measures q_1 there: the estimate
+  // ends within a few sigma of the stop, its variance below sigma^2, the steps are flagged and
+  // counted; a hard clamp puts q_1 exactly on the stop and leaves its variance as it was.
+  auto p = sledRigParams<kN, double>();
+  p.sensors = conventionalSensorSet();
+  p.sensors.mag_model = MagModel::kNone;
+  const double sigma = 0.3 * M_PI / 180;
+  Sample<kN, double> s;
+  for (int i = 0; i < kN; ++i) {
+    s.flags[i] = kSampleGyro;
+    s.gyro_rad_s[i].setZero();
+  }
+  double past[2] = {0, 0}, var[2] = {0, 0};
+  std::uint32_t clamps = 0;
+  for (int soft = 0; soft < 2; ++soft) {
+    p.joint_limit_sigma_rad = soft ? sigma : 0.0;
+    Ekf ekf;
+    ekf.setup(p);
+    Ekf::StateVec xm = ekf.x();
+    xm(L::angle(0)) = p.links[0].q_min_rad - 3 * M_PI / 180;
+    ekf.setMean(xm);
+    bool flagged = false;
+    for (int k = 0; k < 100; ++k) {
+      ekf.step(s, 1e-3);
+      flagged = flagged || (ekf.status() & kStatusClamped);
+    }
+    CHECK(flagged);
+    past[soft] = p.links[0].q_min_rad - ekf.x()(L::angle(0));
+    var[soft] = ekf.P()(L::angle(0), L::angle(0));
+    if (soft) clamps = ekf.counters().clamps;
+  }
+  INFO("past the stop: hard " << past[0] << ", soft " << past[1] << " rad; variance " << var[0] << " / " << var[1]);
+  CHECK(past[0] == doctest::Approx(0.0).epsilon(1e-9));
+  CHECK(std::abs(past[1]) < 3 * sigma);
+  CHECK(var[1] < 2 * sigma * sigma);
+  CHECK(var[0] > 10 * var[1]);
+  CHECK(clamps > 10);
+}
+
 TEST_CASE("magnetic disturbance gate: norm check inflates or skips, and reports it") {
   for (GateAction action : {GateAction::kInflate, GateAction::kSkip}) {
     auto p = testParams(conventionalSensorSet());

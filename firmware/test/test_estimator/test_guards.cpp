@@ -204,6 +204,26 @@ TEST_CASE("no heap: every update path of step() runs without operator new") {
     ekf->step(s, kNaN);
     allocations += heapAllocations() - before;
   }
+  {  // the calibration build with every option: field state, scale and offset states, adaptive
+     // rate noise, rest phase, soft joint limits
+    auto p = sledRigParams<kN, double>();
+    p.sensors = proposedSensorSet();
+    p.sensors.mag_model = MagModel::kFieldState;
+    p.sensors.estimate_gyro_scale = p.sensors.estimate_accel_offset = p.sensors.adaptive_rate_noise = true;
+    p.sensors.rest_zeroing = true;
+    p.joint_limit_sigma_rad = 0.005;
+    p.field_pair_length_m = 0.1;
+    auto ekf = std::make_unique<PlanarEkf<kN, double, true>>();
+    ekf->setup(p);
+    auto s = restSample();
+    auto moving = s;
+    for (int i = 0; i < kN; ++i) moving.gyro_rad_s[i] << 0, 0, -3.0;  // leaves the rest, drives past a stop
+    const std::size_t before = heapAllocations();
+    for (int k = 0; k < 400; ++k) ekf->step(k < 250 ? s : moving, 1e-3);
+    allocations += heapAllocations() - before;
+    CHECK(ekf->restEstimate().done);
+    CHECK(ekf->counters().clamps > 0);
+  }
   PlanarEkf<6, float> big;
   big.setup(sledRigParams<6, float>());
   Sample<6, float> s6;

@@ -306,6 +306,7 @@ class PlanarEkf {
     if (ss.mag_model != MagModel::kNone) {
       for (int i = 0; i < N; ++i) updateMagLink(s, i);
     }
+    softJointLimits();
   }
 
   // The one shared measurement update, Joseph form (expanded) with a symmetrised P. Rejects (returns
@@ -696,8 +697,47 @@ class PlanarEkf {
     P_.col(k).setZero();
   }
 
+  // Soft joint limits (joint_limit_sigma_rad > 0): an angle past its stop is measured at the stop,
+  // z = q_limit with variance sigma^2 (the stop's compliance), instead of being clamped there: the
+  // covariance learns what the stop says (so a smoother sees it), and the estimate may sit past the
+  // stop by what the stop gives under load.
+  void softJointLimits() {
+    if (!params_.sensors.clamp_joint_limits || !(params_.joint_limit_sigma_rad > S(0))) return;
+    for (int i = 0; i < N; ++i) {
+      const S q = x_(Layout::angle(i));
+      const S lo = params_.links[i].q_min_rad, hi = params_.links[i].q_max_rad;
+      if (q >= lo && q <= hi) continue;
+      Measurement<S, 1, kDim> m;
+      m.H.setZero();
+      m.H(0, Layout::angle(i)) = S(1);
+      m.y(0) = (q < lo ? lo : hi) - q;
+      m.R(0, 0) = sq(params_.joint_limit_sigma_rad);
+      status_ |= kStatusClamped;
+      ++counters_.clamps;
+      fuseLimit(m);
+    }
+  }
+  // The shared update without the innovation gate and the NIS bookkeeping (a constraint, not a sensor).
+  void fuseLimit(const Measurement<S, 1, kDim>& m) {
+    const Vec<S, kDim> pht = P_ * m.H.transpose();
+    const S s_val = (m.H * pht)(0, 0) + m.R(0, 0);
+    if (!(s_val > S(0)) || !std::isfinite(s_val)) return (void)reject();
+    Vec<S, kDim> k = pht / s_val;
+    if constexpr (kCalib)
+      if (scale_hold_s_ > S(0))
+        for (int i = 0; i < N; ++i) k(Layout::gyroScale(i)) = k(Layout::accelOffset(i)) = S(0);
+    x_ += k * m.y(0);
+    // Joseph form, expanded: P - K (H P) - (P H^T) K^T + K S K^T
+    tmp_.noalias() = (s_val * k) * k.transpose();
+    tmp_.noalias() -= k * pht.transpose();
+    tmp_.noalias() -= pht * k.transpose();
+    P_ += tmp_;
+    P_ = S(0.5) * (P_ + P_.transpose()).eval();
+    checkHealth();
+  }
+
   void clampJoints() {
-    if (!params_.sensors.clamp_joint_limits) return;
+    if (!params_.sensors.clamp_joint_limits || params_.joint_limit_sigma_rad > S(0)) return;
     for (int i = 0; i < N; ++i) {
       S& q = x_(Layout::angle(i));
       const S lo = params_.links[i].q_min_rad, hi = params_.links[i].q_max_rad;

@@ -134,7 +134,8 @@ struct Params {
   // BNO055 zero-g offset +-80 mg typ. (datasheet Table 3-4), taken as 2 sigma: the prior without
   // a rest phase. After one the mean is in accel_offset_link_m_s2 and the state's variance is the
   // rest mean's (accel_noise^2 / n) plus sigma_rest_accel_offset^2 for what the rest cannot see
-  // (the pose on the stops is known to ~1 deg: a tilt couples a fraction of g into the plane).
+  // (a joint axis tilted from the vertical by a puts g sin a into the plane, turning with the
+  // link: 0.02 m/s^2 is a = 0.1 deg; the simulator's axes are vertical).
   S sigma0_accel_offset_m_s2 = S(0.4);
   S sigma_rest_accel_offset_m_s2 = S(0.02);
   // After a model-error event (a rate inflation or an innovation-gate rejection: an impact or a
@@ -187,6 +188,10 @@ struct Params {
   // The high-g accelerometer's in-plane offsets (link frame); the rest phase writes its estimate
   // here when the part reports during the rest.
   std::array<Vec2<S>, N> highg_offset_link_m_s2{};
+
+  // Joint limits (with sensors.clamp_joint_limits): 0 clamps an angle past its stop to the stop;
+  // > 0 measures it at the stop with this standard deviation instead (soft limits, see ekf.hpp).
+  S joint_limit_sigma_rad = S(0);
 
   // Divergence guard: any state variance above this (or non-finite) resets the filter.
   S max_variance = S(1e6);
