@@ -31,7 +31,11 @@ REST_METHODS = ("conventional+rest", "dmf+rest", "proposed+rest", "control:gyro+
 # The ablation beyond the thesis (issue #8): controls, then one addition at a time and together.
 ABLATION_METHODS = ("control:gyro+rest", "proposed+rest+arn", "proposed+rest+scale", "proposed+rest+arn+scale",
                     "control:gyro+accel+rest+arn", "conventional+rest+field", "proposed+rest+arn+field",
-                    "proposed+rest+arn+field+pair", "proposed+rest+arn+highg")
+                    "proposed+rest+arn+field+pair", "proposed+rest+arn+highg", "dmf+offset", "proposed+rest+arn+offset",
+                    "proposed+rest+arn+scale+offset", "proposed+rest+arn+field+pair+scale+offset+highg+softlim",
+                    "proposed+rest+arn+softlim", "proposed+rest+arn+offset+softlim",
+                    "proposed+rest+arn+offset+softlim+highg", "proposed+rest+arn+rts",
+                    "proposed+rest+arn+offset+softlim+highg+rts")
 _FILTERS = {1: _core.PlanarEkf1, 2: _core.PlanarEkf2, 3: _core.PlanarEkf3, 4: _core.PlanarEkf4,
             5: _core.PlanarEkf5, 6: _core.PlanarEkf6}
 _CALIB_FILTERS = {2: _core.PlanarEkf2Calib}  # compiled with the self-calibration states (6N)
@@ -104,6 +108,25 @@ SENSOR_SETS["proposed+rest+arn+field+pair"] = SENSOR_SETS["proposed+rest+arn+fie
 # With the high-g accelerometer (the sensor set is the same: the filter uses the part when the
 # recording has it); the benchmark runs it on recordings simulated with the part.
 SENSOR_SETS["proposed+rest+arn+highg"] = dict(SENSOR_SETS["proposed+rest+arn"], use_highg=True)
+# Accelerometer offset states along the links: on the thesis's DMF filter (no rest phase: the
+# offsets are unknown, the prior is the datasheet's) and on top of rest + arn; both calibration
+# kinds together; and every addition at once. Link 1's offset too (accel_offset_base_link): on
+# the tuning runs that was better than without it, both without (1.90 vs 2.66 deg) and with the
+# rest phase (0.60 vs 0.61).
+_OFFSET = dict(estimate_accel_offset=True, accel_offset_base_link=True)
+SENSOR_SETS["dmf+offset"] = dict(SENSOR_SETS["dmf"], **_OFFSET)
+SENSOR_SETS["proposed+rest+arn+offset"] = dict(SENSOR_SETS["proposed+rest+arn"], **_OFFSET)
+SENSOR_SETS["proposed+rest+arn+scale+offset"] = dict(SENSOR_SETS["proposed+rest+arn+scale"], **_OFFSET)
+# Soft joint limits (joint_limit_sigma_rad, tuned on LIMIT_GRID): the sensor set is the same, the
+# stop is a measurement instead of a clamp.
+SENSOR_SETS["proposed+rest+arn+softlim"] = SENSOR_SETS["proposed+rest+arn"]
+SENSOR_SETS["proposed+rest+arn+offset+softlim"] = SENSOR_SETS["proposed+rest+arn+offset"]
+SENSOR_SETS["proposed+rest+arn+offset+softlim+highg"] = dict(SENSOR_SETS["proposed+rest+arn+offset"], use_highg=True)
+SENSOR_SETS["proposed+rest+arn+field+pair+scale+offset+highg+softlim"] = dict(
+    SENSOR_SETS["proposed+rest+arn+field"], estimate_gyro_scale=True, use_highg=True, **_OFFSET)
+# Offline (non-causal): the same filter, then the RTS smoother of `linkfuse refuse`.
+SENSOR_SETS["proposed+rest+arn+rts"] = SENSOR_SETS["proposed+rest+arn"]
+SENSOR_SETS["proposed+rest+arn+offset+softlim+highg+rts"] = SENSOR_SETS["proposed+rest+arn+offset+softlim+highg"]
 # What the fusion node runs (firmware/lib/linkfuse_app Node::setupFilter): keep the two in step.
 NODE_METHOD = "proposed+rest+arn"
 
@@ -172,6 +195,13 @@ FIELD_GRID = [dict(torque_psd_N2m2s=q, field_heading_var_per_m=v, accel_noise_m_
 # reference) and the term's length scale instead of the base rate's axis.
 PAIR_GRID = [dict(torque_psd_N2m2s=q, field_heading_var_per_m=0.005, field_pair_length_m=l, accel_noise_m_s2=_AN * a)
              for q in (1e-4, 1e-3, 1e-2, 1e-1) for l in (0.03, 0.1, 0.3) for a in (1.0, 10.0)]
+# Soft joint limits: the stop's standard deviation replaces the magnetometer-trust axis (the DMF +
+# coupled-pair filter's magnetometer earns nothing measurable, docs/accuracy).
+LIMIT_GRID = [dict(torque_psd_N2m2s=q, joint_limit_sigma_rad=float(np.radians(sg)), accel_noise_m_s2=_AN * a)
+              for q in (1e-4, 1e-3, 1e-2, 1e-1) for sg in (0.1, 0.3, 1.0) for a in (1.0, 10.0)]
+# Every addition at once: PAIR_GRID, with the soft limits' sigma fixed at 1 deg (what the
+# soft-limit filter chose on the tuning runs).
+ALL_GRID = [dict(g, joint_limit_sigma_rad=float(np.radians(1.0))) for g in PAIR_GRID]
 VQF_GRID = [dict(tauAcc=a, tauMag=m, magDistRejectionEnabled=d) for a in (1.0, 3.0, 10.0)
             for m in (1.0, 3.0, 9.0, 30.0) for d in (True, False)]
 
@@ -221,10 +251,15 @@ def run_ekf(raw: RawRecording, rig: RigSpec, suite: SensorSuite, method: str, tu
         ok = ((raw.flags & FLAG["highg_present"]) != 0) & ((raw.flags & FLAG["highg_saturated"]) == 0)
         inputs = (*inputs[:4], inputs[4] | np.where(ok, _core.SAMPLE_HIGHG, 0).astype(np.uint8), inputs[5])
         kw["highg"] = np.ascontiguousarray(raw.highg, dtype=np.float64)
+    smooth = "rts" in method.split("+")  # offline: the RTS smoother after the filter (linkfuse refuse)
     t0 = time.perf_counter()
-    out = f.run_batch(*inputs, store_covariance=store_covariance, **kw)
+    out = f.run_batch(*inputs, store_covariance=store_covariance, store_smoother=smooth, **kw)
     dt = time.perf_counter() - t0
     x = out["x"]
+    if smooth:
+        from .analysis.refuse import rts_smooth
+
+        x = rts_smooth(out, n)[0]
     res = FusionResult(method, raw.t_s, x[:, :n].copy(), x[:, n:2 * n].copy(), out["status"], dt, dict(tuning or {}))
     res.raw_out = out  # type: ignore[attr-defined]
     return res
@@ -278,7 +313,12 @@ def joint_rmse_deg(res: FusionResult, raw: RawRecording, t_from: float, t_to: fl
 def grid_for(method: str) -> list[dict]:
     if method == "vqf":
         return VQF_GRID
-    if method.endswith("+pair"):
+    parts = method.split("+")
+    if "pair" in parts and "softlim" in parts:
+        return ALL_GRID
+    if "softlim" in parts:
+        return LIMIT_GRID
+    if "pair" in parts:
         return PAIR_GRID
     return FIELD_GRID if "field" in method else EKF_GRID
 

@@ -40,12 +40,26 @@ LABEL = {"conventional": "conventional (gyro + mag, initial ref.)", "dmf": "DMF 
          "conventional+rest+field": "gyro + field-state magnetometer + rest",
          "proposed+rest+arn+field": "DMF + coupled pair, field-state model + rest + adaptive rate noise",
          "proposed+rest+arn+field+pair": "... + pair-difference term",
-         "proposed+rest+arn+highg": "proposed + rest + adaptive rate noise + high-g accelerometer"}
+         "proposed+rest+arn+highg": "proposed + rest + adaptive rate noise + high-g accelerometer",
+         "dmf+offset": "DMF + accelerometer offset states (no rest phase)",
+         "proposed+rest+arn+offset": "proposed + rest + adaptive rate noise + accelerometer offset states",
+         "proposed+rest+arn+scale+offset": "proposed + rest + arn + gyro scale + accelerometer offset states",
+         "proposed+rest+arn+field+pair+scale+offset+highg+softlim": "all additions: rest, arn, field state + pair "
+                                                                     "term, scale and offset states, high-g, soft limits",
+         "proposed+rest+arn+softlim": "proposed + rest + arn + soft joint limits",
+         "proposed+rest+arn+offset+softlim": "proposed + rest + arn + offset states + soft joint limits",
+         "proposed+rest+arn+offset+softlim+highg": "the additions that earned: rest, arn, offset states, soft limits, high-g",
+         "proposed+rest+arn+rts": "offline: proposed + rest + arn, RTS-smoothed (linkfuse refuse)",
+         "proposed+rest+arn+offset+softlim+highg+rts": "offline: the additions that earned, RTS-smoothed"}
 COLOR = {"conventional": "tab:green", "dmf": "tab:orange", "proposed": "tab:red", "vqf": "tab:purple",
          "conventional+rest": "darkgreen", "dmf+rest": "saddlebrown", "proposed+rest": "darkred",
          "control:gyro+accel+rest": "0.4", "control:gyro+rest": "0.7", "proposed+rest+arn": "tab:blue",
          "proposed+rest+scale": "tab:cyan", "proposed+rest+arn+scale": "navy", "control:gyro+accel+rest+arn": "0.55",
-         "conventional+rest+field": "olive", "proposed+rest+arn+field": "magenta", "proposed+rest+arn+field+pair": "pink", "proposed+rest+arn+highg": "teal"}
+         "conventional+rest+field": "olive", "proposed+rest+arn+field": "magenta", "proposed+rest+arn+field+pair": "pink", "proposed+rest+arn+highg": "teal",
+         "dmf+offset": "gold", "proposed+rest+arn+offset": "tab:brown", "proposed+rest+arn+scale+offset": "slateblue",
+         "proposed+rest+arn+field+pair+scale+offset+highg+softlim": "black", "proposed+rest+arn+softlim": "tab:pink",
+         "proposed+rest+arn+offset+softlim": "darkorange", "proposed+rest+arn+offset+softlim+highg": "crimson",
+         "proposed+rest+arn+rts": "lightblue", "proposed+rest+arn+offset+softlim+highg+rts": "lightcoral"}
 TUNING_SEEDS = (1000, 1001)
 
 
@@ -63,7 +77,7 @@ def with_highg(r):
 
 
 def _for(method: str, r, cache: dict):
-    if not method.endswith("+highg"):
+    if "highg" not in method.split("+"):
         return r
     hit = cache.get(id(r))
     if hit is None or hit[0] is not r:  # keyed by identity (and kept alive with the run)
