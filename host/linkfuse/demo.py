@@ -34,9 +34,9 @@ def main(out: str = "reports/demo", speed: float = 2.1, field: str = "nonuniform
     say(f"1/5 simulating a sled run: {speed} m/s, {field} field, seed {seed}")
     run = sled_run(speed, field, seed=seed)
     say(f"    collision at {run.truth.v_collision:.2f} m/s, {len(run.raw.sample_time_us):,} ticks at 1 kHz, 2 links")
-    # The fusion node's onboard filter: the best of the accuracy benchmark, with the tuning the
-    # benchmark chose for it (docs/accuracy/table.md).
-    tuning = {"torque_psd_N2m2s": 0.001, "mag_noise_uT": 0.6, "mag_b_noise_uT": 0.6, "accel_noise_m_s2": 0.58}
+    # The fusion node's onboard filter (NODE_METHOD) with the tuning the accuracy benchmark chose
+    # for it (docs/accuracy/table.md).
+    tuning = {"torque_psd_N2m2s": 0.0001, "joint_limit_sigma_rad": float(np.radians(1.0)), "accel_noise_m_s2": 0.58}
     method = method or NODE_METHOD
     say(f"2/5 running the node's filter ({method}) on the raw samples")
     res = run_ekf(run.raw, run.rig, run.suite, method, tuning)

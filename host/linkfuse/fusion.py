@@ -128,13 +128,16 @@ SENSOR_SETS["proposed+rest+arn+field+pair+scale+offset+highg+softlim"] = dict(
 SENSOR_SETS["proposed+rest+arn+rts"] = SENSOR_SETS["proposed+rest+arn"]
 SENSOR_SETS["proposed+rest+arn+offset+softlim+highg+rts"] = SENSOR_SETS["proposed+rest+arn+offset+softlim+highg"]
 # What the fusion node runs (firmware/lib/linkfuse_app Node::setupFilter): keep the two in step.
-NODE_METHOD = "proposed+rest+arn"
+# Its rig model's defaults where they differ from the core's (RigModel::thesisRig): the soft joint
+# limits' 1 deg, what the accuracy benchmark chose for proposed+rest+arn+softlim.
+NODE_METHOD = "proposed+rest+arn+softlim"
+NODE_RIG_DEFAULTS = {"JOINT_LIMIT_SIGMA_RAD": float(np.radians(1.0))}
 
 _RIG_LINK_FIELDS = ("length_m", "mass_kg", "com_m", "inertia_kg_m2", "damping_N_m_s", "q0_rad", "q_min_rad",
                     "q_max_rad")
 _RIG_GLOBAL = {"GYRO_NOISE_RAD_S": ("gyro_noise_rad_s",), "ACCEL_NOISE_M_S2": ("accel_noise_m_s2",),
                "MAG_NOISE_UT": ("mag_noise_uT", "mag_b_noise_uT"), "TORQUE_PSD_N2M2S": ("torque_psd_N2m2s",),
-               "FIELD_VAR_PER_M": ("field_heading_var_per_m",)}
+               "FIELD_VAR_PER_M": ("field_heading_var_per_m",), "JOINT_LIMIT_SIGMA_RAD": ("joint_limit_sigma_rad",)}
 # The node's filter options that switch the sensor set (RigModel::apply): key -> (switch, codes).
 MAG_MODEL_CODES = ("none", "initial", "previous", "field")  # the DBC's MAG_MODEL values 0..3
 _RIG_OPTIONS = {"MAG_MODEL": ("mag_model", MAG_MODEL_CODES), "GYRO_SCALE": ("estimate_gyro_scale", (False, True)),

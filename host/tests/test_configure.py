@@ -99,7 +99,7 @@ def test_rig_model_applies_to_filter_parameters_like_the_node():
     keys = config_keys(BatchDecoder())
     options = ("MAG_MODEL", "GYRO_SCALE", "ACCEL_OFFSET")
     rig_keys = {k: (1.0 if k in options else 0.1) for k, v in keys.items() if v >= 48}
-    assert set(options) | {"FIELD_VAR_PER_M", "TORQUE_PSD_N2M2S", "L2_IMU_Y_M"} <= set(rig_keys)
+    assert set(options) | {"FIELD_VAR_PER_M", "JOINT_LIMIT_SIGMA_RAD", "TORQUE_PSD_N2M2S", "L2_IMU_Y_M"} <= set(rig_keys)
     apply_rig_model(_core.default_params(2), rig_keys)  # every DBC rig key is known here
 
 
@@ -112,11 +112,12 @@ def test_filter_options_switch_the_sensor_set_like_the_node():
 
     base = _core.default_params(2)
     base["sensors"] = {**base["sensors"], **SENSOR_SETS[NODE_METHOD]}
-    p = apply_rig_model(base, {"MAG_MODEL": 3, "FIELD_VAR_PER_M": 0.5, "GYRO_SCALE": 0, "ACCEL_OFFSET": 1})
+    p = apply_rig_model(base, {"MAG_MODEL": 3, "FIELD_VAR_PER_M": 0.5, "GYRO_SCALE": 0, "ACCEL_OFFSET": 1,
+                               "JOINT_LIMIT_SIGMA_RAD": 0.01})
     s = p["sensors"]
     assert (s["mag_model"], s["estimate_gyro_scale"], s["estimate_accel_offset"]) == ("field", False, True)
     assert s["rest_zeroing"] and s["adaptive_rate_noise"] and s["mag_source"] == "pair"
-    assert p["field_heading_var_per_m"] == 0.5
+    assert p["field_heading_var_per_m"] == 0.5 and p["joint_limit_sigma_rad"] == 0.01
     assert make_filter(p).dim == 12  # the calibration build, as on the node
     kept = apply_rig_model(base, {"MAG_MODEL": 1, "ACCEL_OFFSET": 1}, options=False)
     assert kept["sensors"] == base["sensors"]

@@ -332,7 +332,8 @@ TEST_CASE("the rig model's SET_CONFIG keys are the DBC's arg2 values") {
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_TORQUE_PSD_N2_M2_S_CHOICE) == &r.torque_psd_N2m2s);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE) == &r.mag_model);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE) == &r.accel_offset);
-  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE + 1) == nullptr);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_JOINT_LIMIT_SIGMA_RAD_CHOICE) == &r.joint_limit_sigma_rad);
+  CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_JOINT_LIMIT_SIGMA_RAD_CHOICE + 1) == nullptr);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L1_LENGTH_M_CHOICE) == &r.link[0].length_m);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L1_IMU_Y_M_CHOICE) == &r.link[0].imu_y_m);
   CHECK(r.field(LINKFUSE_CAN_COMMAND_ARG2_L2_Q0_RAD_CHOICE) == &r.link[1].q0_rad);
@@ -387,13 +388,15 @@ TEST_CASE("the fusion node's filter options are set over CAN: magnetometer model
   CHECK_FALSE(s0.estimate_accel_offset);
   CHECK(s0.rest_zeroing);
   CHECK(s0.adaptive_rate_noise);
+  CHECK(r.node.filter().params().joint_limit_sigma_rad == doctest::Approx(M_PI / 180).epsilon(1e-5));  // soft limits, 1 deg
   const struct {
     std::uint16_t key;
     float value;
   } ok[] = {{LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE, 3.0f},
             {LINKFUSE_CAN_COMMAND_ARG2_FIELD_VAR_PER_M_CHOICE, 0.5f},
             {LINKFUSE_CAN_COMMAND_ARG2_GYRO_SCALE_CHOICE, 1.0f},
-            {LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE, 1.0f}};
+            {LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE, 1.0f},
+            {LINKFUSE_CAN_COMMAND_ARG2_JOINT_LIMIT_SIGMA_RAD_CHOICE, 0.0f}};  // back to the clamp
   for (const auto& k : ok) {
     command(r, proto::Opcode::kSetConfig, floatBits(k.value), k.key);
     CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kOk));
@@ -403,6 +406,7 @@ TEST_CASE("the fusion node's filter options are set over CAN: magnetometer model
   CHECK(p.field_heading_var_per_m == 0.5f);
   CHECK(p.sensors.estimate_gyro_scale);
   CHECK(p.sensors.estimate_accel_offset);
+  CHECK(p.joint_limit_sigma_rad == 0.0f);
   CHECK(p.sensors.mag_source == est::MagSource::kCoupledPair);  // the rest of the sensor set is kept
   CHECK(p.sensors.rest_zeroing);
   // the states are live: link 2's calibration states have prior variance
@@ -415,7 +419,8 @@ TEST_CASE("the fusion node's filter options are set over CAN: magnetometer model
              {LINKFUSE_CAN_COMMAND_ARG2_MAG_MODEL_CHOICE, 1.5f},
              {LINKFUSE_CAN_COMMAND_ARG2_FIELD_VAR_PER_M_CHOICE, -0.1f},
              {LINKFUSE_CAN_COMMAND_ARG2_GYRO_SCALE_CHOICE, 2.0f},
-             {LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE, -1.0f}};
+             {LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE, -1.0f},
+             {LINKFUSE_CAN_COMMAND_ARG2_JOINT_LIMIT_SIGMA_RAD_CHOICE, -0.01f}};
   for (const auto& k : bad) {
     command(r, proto::Opcode::kSetConfig, floatBits(k.value), k.key);
     CHECK(lastAck(r.can).result == std::uint8_t(proto::AckResult::kBadArgument));

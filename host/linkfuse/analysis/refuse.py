@@ -21,7 +21,7 @@ import numpy as np
 
 from .. import _core
 from ..capture.session import load_table
-from ..fusion import NODE_METHOD, SENSOR_SETS, apply_rig_model, make_filter
+from ..fusion import NODE_METHOD, NODE_RIG_DEFAULTS, SENSOR_SETS, apply_rig_model, make_filter
 
 def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed means and variances of every state but the clones ([q, qd, b_g] and, in the build
@@ -122,6 +122,8 @@ def refuse(session: str | Path, params: dict | None = None, method: str | None =
     # The node's order (Node::setupFilter): its sensor set, then the rig model with its options. A
     # method asked for explicitly keeps its own sensor set.
     p["sensors"] = {**p["sensors"], **SENSOR_SETS[method or NODE_METHOD]}
+    if params is None:  # the node's rig-model defaults on top of the core's
+        rig_model = {**NODE_RIG_DEFAULTS, **(rig_model or {})}
     if rig_model:  # what `linkfuse configure` set on the node, recorded with the capture's --rig
         p = apply_rig_model(p, rig_model, options=method is None)
     for k, v in (tuning or {}).items():

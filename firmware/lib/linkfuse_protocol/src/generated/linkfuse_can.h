@@ -105,6 +105,7 @@ extern "C" {
 #define LINKFUSE_CAN_COMMAND_ARG2_FIELD_VAR_PER_M_CHOICE (53u)
 #define LINKFUSE_CAN_COMMAND_ARG2_GYRO_SCALE_CHOICE (54u)
 #define LINKFUSE_CAN_COMMAND_ARG2_ACCEL_OFFSET_CHOICE (55u)
+#define LINKFUSE_CAN_COMMAND_ARG2_JOINT_LIMIT_SIGMA_RAD_CHOICE (56u)
 #define LINKFUSE_CAN_COMMAND_ARG2_L1_LENGTH_M_CHOICE (64u)
 #define LINKFUSE_CAN_COMMAND_ARG2_L1_MASS_KG_CHOICE (65u)
 #define LINKFUSE_CAN_COMMAND_ARG2_L1_COM_M_CHOICE (66u)
@@ -1517,7 +1518,7 @@ struct linkfuse_can_raw_frag_t {
 /**
  * Signals in message COMMAND.
  *
- * Host to node (id = 0x600 + node, node 0 = all). Configuration changes are refused while streaming. SET_CONFIG: arg2 = key (the arg2 value table: node settings 1-7, the fusion node's rig model 48-51, its filter options 52-55 (MAG_MODEL 0 none, 1 initial reference, 2 previous step, 3 field state; FIELD_VAR_PER_M rad^2/m; GYRO_SCALE and ACCEL_OFFSET 0 off, 1 on) and per chain link L1_* from 64, L2_* from 96), arg = value (IEEE-754 float32 bits); other opcodes leave arg2 0.
+ * Host to node (id = 0x600 + node, node 0 = all). Configuration changes are refused while streaming. SET_CONFIG: arg2 = key (the arg2 value table: node settings 1-7, the fusion node's rig model 48-51, its filter options 52-56 (MAG_MODEL 0 none, 1 initial reference, 2 previous step, 3 field state; FIELD_VAR_PER_M rad^2/m; GYRO_SCALE and ACCEL_OFFSET 0 off, 1 on; JOINT_LIMIT_SIGMA_RAD 0 clamps at the joint stops, > 0 measures an angle past a stop at the stop with this standard deviation) and per chain link L1_* from 64, L2_* from 96), arg = value (IEEE-754 float32 bits); other opcodes leave arg2 0.
  *
  * All signal values are as on the CAN bus.
  */

@@ -45,6 +45,9 @@ RigModel RigModel::thesisRig() {
   r.field_var_per_m = p.field_heading_var_per_m;
   r.gyro_scale = 0.0f;
   r.accel_offset = 0.0f;
+  // Soft joint limits at 1 deg: what the accuracy benchmark chose (docs/accuracy; better than the
+  // clamp in every sled cell)
+  r.joint_limit_sigma_rad = 0.0174533f;
   return r;
 }
 
@@ -63,6 +66,7 @@ bool RigModel::valid() const {
   const auto oneOf = [](float v, int hi) { return v >= 0.0f && v <= float(hi) && v == float(int(v)); };
   ok = ok && oneOf(mag_model, int(est::MagModel::kFieldState)) && oneOf(gyro_scale, 1) && oneOf(accel_offset, 1);
   ok = ok && std::isfinite(field_var_per_m) && field_var_per_m >= 0.0f;
+  ok = ok && std::isfinite(joint_limit_sigma_rad) && joint_limit_sigma_rad >= 0.0f;
   return ok;
 }
 
@@ -112,6 +116,7 @@ void RigModel::apply(est::Params<kChainLinks, float>& p) const {
   p.field_heading_var_per_m = field_var_per_m;
   p.sensors.estimate_gyro_scale = gyro_scale != 0.0f;
   p.sensors.estimate_accel_offset = accel_offset != 0.0f;
+  p.joint_limit_sigma_rad = joint_limit_sigma_rad;
 }
 
 std::uint32_t NodeConfig::hash() const {
@@ -163,7 +168,7 @@ void Node::begin(std::uint8_t reset_cause) {
 
 void Node::setupFilter() {
   auto p = est::sledRigParams<kChainLinks, float>();
-  // host: linkfuse.fusion.NODE_METHOD ("proposed+rest+arn") names this sensor set; the rig
+  // host: linkfuse.fusion.NODE_METHOD ("proposed+rest+arn+softlim") names this sensor set; the rig
   // model's options (magnetometer model, calibration states) then change it, as
   // linkfuse.fusion.node_sensor_set does on the host
   p.sensors = est::proposedSensorSet();

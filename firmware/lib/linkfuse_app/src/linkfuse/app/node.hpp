@@ -24,9 +24,10 @@ constexpr std::uint8_t kFwMajor = 0, kFwMinor = 1, kFwPatch = 0;
   X(length_m) X(mass_kg) X(com_m) X(inertia_kg_m2) X(damping_N_m_s) X(q0_rad) X(q_min_rad) X(q_max_rad) X(imu_x_m) X(imu_y_m)
 #define LF_RIG_GLOBAL_FIELDS(X) X(gyro_noise_rad_s) X(accel_noise_m_s2) X(mag_noise_uT) X(torque_psd_N2m2s)
 // The filter's options (keys after the rig-wide fields): the magnetometer model (0 none, 1 initial
-// reference, 2 previous step, 3 field state), the field state's heading variance per metre, and the
-// self-calibration states (0 off, 1 on). Defaults: host linkfuse.fusion.NODE_METHOD.
-#define LF_RIG_OPTION_FIELDS(X) X(mag_model) X(field_var_per_m) X(gyro_scale) X(accel_offset)
+// reference, 2 previous step, 3 field state), the field state's heading variance per metre, the
+// self-calibration states (0 off, 1 on) and the joint stops' standard deviation (0: clamp there).
+// Defaults: host linkfuse.fusion.NODE_METHOD and NODE_RIG_DEFAULTS.
+#define LF_RIG_OPTION_FIELDS(X) X(mag_model) X(field_var_per_m) X(gyro_scale) X(accel_offset) X(joint_limit_sigma_rad)
 
 // The fusion node's filter: compiled with the self-calibration states (12 states for the two-link
 // rig; they cost nothing in accuracy when off, and ~2x the 8-state filter's time, README).
