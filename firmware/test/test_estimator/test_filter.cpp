@@ -278,6 +278,39 @@ TEST_CASE("gyro biases are learned with the magnetometer as angle reference") {
   CHECK((b_hat - t.bias).cwiseAbs().maxCoeff() < 0.002);
 }
 
+namespace {
+
+// A chain spinning freely (no damping, tight process noise) from the truth's state, which the
+// filter also starts from; DMF without magnetometers, gyro biases with a zero random walk. Returns
+// the rate RMSE over the second half of 4 s; the filter is left for inspection.
+double spinRun(const SensorSet& ss, Truth<kN> t, unsigned seed, EkfS& ekf) {
+  auto p = testParams(ss);
+  for (auto& l : p.links) l.damping_N_m_s = 0.0;
+  ChainCoefficients<kN, double> cf;
+  cf.setup(p);
+  ekf.setup(p);
+  std::mt19937 rng(seed);
+  EkfS::StateVec xm = ekf.x();
+  xm.head<4>() = t.z;
+  ekf.setMean(xm);
+  auto pq = p;
+  pq.torque_psd_N2m2s = 1e-6;
+  pq.gyro_bias_rw_rad_s_sqrt_s = 0;
+  double err2 = 0;
+  int n = 0;
+  for (int k = 0; k < 4000; ++k) {
+    truthStep<kN>(pq, cf, t, 1e-3, rng);
+    ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
+    if (k >= 2000) {
+      err2 += (ekf.x().segment<2>(LS::kRate) - t.z.tail<2>()).squaredNorm();
+      ++n;
+    }
+  }
+  return std::sqrt(err2 / n);
+}
+
+}  // namespace
+
 TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal term") {
   // GIVEN a spinning chain whose gyros read 2 % high and 1.5 % low, DMF without magnetometers
   // WHEN the filter estimates scale states  THEN it finds them and the rates are unbiased;
@@ -285,38 +318,16 @@ TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal t
   SensorSet ss = dmfSensorSet();
   ss.mag_model = MagModel::kNone;
   ss.clamp_joint_limits = false;
-  double rate_err[2] = {0, 0};
   ss.gyro_scale_base_link = true;  // the synthetic base does not accelerate
+  Truth<kN> t;
+  t.z << 0.3, 0.2, 8.0, -3.0;
+  t.bias.setZero();
+  t.scale << 0.02, -0.015;
+  double rate_err[2] = {0, 0};
   for (int with_scale = 0; with_scale < 2; ++with_scale) {
     ss.estimate_gyro_scale = with_scale == 1;
-    auto p = testParams(ss);
-    for (auto& l : p.links) l.damping_N_m_s = 0.0;
-    ChainCoefficients<kN, double> cf;
-    cf.setup(p);
     EkfS ekf;
-    ekf.setup(p);
-    std::mt19937 rng(9);
-    Truth<kN> t;
-    t.z << 0.3, 0.2, 8.0, -3.0;
-    t.bias.setZero();
-    t.scale << 0.02, -0.015;
-    EkfS::StateVec xm = ekf.x();
-    xm.head<4>() = t.z;
-    ekf.setMean(xm);
-    auto pq = p;
-    pq.torque_psd_N2m2s = 1e-6;
-    pq.gyro_bias_rw_rad_s_sqrt_s = 0;
-    double err2 = 0;
-    int n = 0;
-    for (int k = 0; k < 4000; ++k) {
-      truthStep<kN>(pq, cf, t, 1e-3, rng);
-      ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
-      if (k >= 2000) {
-        err2 += (ekf.x().segment<2>(LS::kRate) - t.z.tail<2>()).squaredNorm();
-        ++n;
-      }
-    }
-    rate_err[with_scale] = std::sqrt(err2 / n);
+    rate_err[with_scale] = spinRun(ss, t, 9, ekf);
     if (with_scale) {
       const Eigen::Vector2d k_hat = ekf.x().segment<2>(LS::kGyroScale);
       INFO("scale true " << t.scale.transpose() << " estimated " << k_hat.transpose());
@@ -336,44 +347,22 @@ TEST_CASE("gyro scale factors are learned from the accelerometers' centripetal t
 
 TEST_CASE("accelerometer offsets along the links are learned from the DMF rows") {
   // GIVEN a spinning chain whose accelerometers read 0.3 and -0.25 m/s^2 off along their links
-  // (a few times the BNO055's +-80 mg zero-g offset would be 0.8), DMF without magnetometers,
-  // gyro biases estimated too  WHEN the filter estimates offset states  THEN it finds them within
+  // (the BNO055's zero-g offset is +-80 mg = 0.8 m/s^2 typ.), DMF without magnetometers, gyro
+  // biases estimated too  WHEN the filter estimates offset states  THEN it finds them within
   // 0.03 m/s^2 and the rate error shrinks; without them the rates carry b / (2 l omega).
   SensorSet ss = dmfSensorSet();
   ss.mag_model = MagModel::kNone;
   ss.clamp_joint_limits = false;
   ss.accel_offset_base_link = true;  // the synthetic base does not accelerate
+  Truth<kN> t;
+  t.z << 0.3, 0.2, 8.0, -3.0;
+  t.bias << 0.004, -0.006;
+  t.accel_offset << 0.3, -0.25;
   double rate_err[2] = {0, 0};
   for (int with_offset = 0; with_offset < 2; ++with_offset) {
     ss.estimate_accel_offset = with_offset == 1;
-    auto p = testParams(ss);
-    for (auto& l : p.links) l.damping_N_m_s = 0.0;
-    ChainCoefficients<kN, double> cf;
-    cf.setup(p);
     EkfS ekf;
-    ekf.setup(p);
-    std::mt19937 rng(10);
-    Truth<kN> t;
-    t.z << 0.3, 0.2, 8.0, -3.0;
-    t.bias << 0.004, -0.006;
-    t.accel_offset << 0.3, -0.25;
-    EkfS::StateVec xm = ekf.x();
-    xm.head<4>() = t.z;
-    ekf.setMean(xm);
-    auto pq = p;
-    pq.torque_psd_N2m2s = 1e-6;
-    pq.gyro_bias_rw_rad_s_sqrt_s = 0;
-    double err2 = 0;
-    int n = 0;
-    for (int k = 0; k < 4000; ++k) {
-      truthStep<kN>(pq, cf, t, 1e-3, rng);
-      ekf.step(makeSample<kN>(p, cf, t, rng), 1e-3);
-      if (k >= 2000) {
-        err2 += (ekf.x().segment<2>(LS::kRate) - t.z.tail<2>()).squaredNorm();
-        ++n;
-      }
-    }
-    rate_err[with_offset] = std::sqrt(err2 / n);
+    rate_err[with_offset] = spinRun(ss, t, 10, ekf);
     if (with_offset) {
       const Eigen::Vector2d b_hat = ekf.x().segment<2>(LS::kAccelOffset);
       INFO("offset true " << t.accel_offset.transpose() << " estimated " << b_hat.transpose());
@@ -383,8 +372,8 @@ TEST_CASE("accelerometer offsets along the links are learned from the DMF rows")
   }
   INFO("rate RMSE without offset states " << rate_err[0] << ", with " << rate_err[1] << " rad/s");
   CHECK(rate_err[1] < 0.2 * rate_err[0]);
-  // By default link 1's offset is not estimated (its DMF row sees the base's acceleration), and
-  // a rest phase leaves the states at 0 with the rest mean's small variance.
+  // By default link 1's offset is not estimated (its DMF row sees the base's acceleration);
+  // without a rest phase link 2's starts from the datasheet prior, 0.4 m/s^2.
   ss.accel_offset_base_link = false;
   EkfS ekf;
   ekf.setup(testParams(ss));
