@@ -226,3 +226,25 @@ def test_error_frames_are_counted_and_recorded(run, tmp_path):
     assert summary["error_frames"] == 4
     ev = load_table(tmp_path / "e", "events")
     assert (ev["kind"] == "error_frame").sum() == 4
+
+
+def test_receive_buffer_is_enlarged_where_the_bus_has_a_socket():
+    """open_bus asks for an 8 MB receive buffer on a SocketCAN socket (a stalled capture would
+    otherwise lose frames once ~200 KB are queued). No SocketCAN here: a UDP socket stands in,
+    which takes the same SOL_SOCKET options; a bus without a socket is left alone."""
+    import socket
+    from types import SimpleNamespace
+
+    from linkfuse.capture.live import enlarge_receive_buffer
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        before = s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        after = enlarge_receive_buffer(SimpleNamespace(socket=s), want_bytes=4 << 20)
+        assert after == s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+        assert after >= before
+        if os.geteuid() == 0:  # SO_RCVBUFFORCE: the kernel doubles the value for its bookkeeping
+            assert after >= 4 << 20
+    finally:
+        s.close()
+    assert enlarge_receive_buffer(SimpleNamespace()) is None

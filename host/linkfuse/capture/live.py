@@ -70,8 +70,31 @@ def open_bus(args) -> can.BusABC:
     if args.data_bitrate and not args.classic:
         kwargs["data_bitrate"] = args.data_bitrate
     if args.interface in (None, "socketcan"):
-        return can.Bus(interface="socketcan", channel=args.can or args.channel or "can0", **kwargs)
+        bus = can.Bus(interface="socketcan", channel=args.can or args.channel or "can0", **kwargs)
+        enlarge_receive_buffer(bus)
+        return bus
     return can.Bus(interface=args.interface, channel=args.channel or args.can, **kwargs)
+
+
+def enlarge_receive_buffer(bus, want_bytes: int = 8 << 20) -> int | None:
+    """Asks the kernel for a larger receive buffer on a SocketCAN bus's socket (the default, about
+    200 KB, holds a few hundred CAN FD frames: a capture that stalls for a fraction of a second,
+    e.g. while a slow machine writes its tables, would lose frames). SO_RCVBUFFORCE where the
+    process may (root / CAP_NET_ADMIN), else SO_RCVBUF up to net.core.rmem_max. Returns the size
+    the socket has, or None for a bus without a socket."""
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return None
+    force = getattr(socket, "SO_RCVBUFFORCE", 33)
+    for opt in (force, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, want_bytes)
+            break
+        except OSError:
+            continue
+    return sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
 
 
 @dataclass
