@@ -143,7 +143,12 @@ def run(out_dir: Path, seeds: int = 3, speeds=THESIS_SPEEDS, fields=("uniform", 
     return summary
 
 
-LONG_SCENARIOS = ("sled", "arm")
+LONG_SCENARIOS = ("sled", "arm", "crash")
+# The crash pulse: the fastest run the rig's drop weight allows over its pull (2.8 m/s) into a
+# stopper 13x stiffer and less damped than the standard one: ~144 g on the platform for a few
+# milliseconds, the BNO055's 16 g clipped for tens of samples per link, link 2 near the gyro's
+# 2000 dps. Where the high-g accelerometer should earn its place.
+CRASH_RIG = dict(stopper_k_N_m=2e6, stopper_zeta=0.3)
 
 
 def _long_run(kind: str, fld: str, long_s: float):
@@ -152,24 +157,32 @@ def _long_run(kind: str, fld: str, long_s: float):
 
     if kind == "sled":
         return sled_run(1.83, fld, seed=0, rig=RigSpec(after_impact_s=long_s))
+    if kind == "crash":
+        return sled_run(2.8, fld, seed=0, rig=RigSpec(**CRASH_RIG))
     return arm_run(fld, seed=0, duration_s=1.5 * long_s)
 
 
 def _long_title(kind: str, long_s: float) -> str:
     if kind == "sled":
         return f"sled: {long_s:g} s of swing after a 1.83 m/s impact"
+    if kind == "crash":
+        return "crash pulse: 2.8 m/s into a stiff stopper (~144 g on the platform), 2 s of swing"
     return f"arm: {1.5 * long_s:g} s of slow arm-like motion (platform at rest, ~1 rad/s)"
+
+
+def _kind_word(kind: str) -> str:
+    return "extra run" if kind == "crash" else "long run"
 
 
 def _long_runs(long_s: float, fields, tuned) -> list[dict]:
     """Per field, seed 0: (sled) the 1.83 m/s run followed by long_s seconds of free swing (it
-    decays; gyro drift accumulates), and (arm) 1.5 long_s seconds of slow arm-like motion through
+    decays; gyro drift accumulates), (arm) 1.5 long_s seconds of slow arm-like motion through
     the field with the platform at rest (little for DMF to see): where a magnetometer has to earn
-    its keep."""
+    its keep; and (crash) the crash pulse, CRASH_RIG."""
     out = []
     for kind in LONG_SCENARIOS:
         for fld in fields:
-            _progress(f"long run: {_long_title(kind, long_s)}, {fld} field")
+            _progress(f"{_kind_word(kind)}: {_long_title(kind, long_s)}, {fld} field")
             r = _long_run(kind, fld, long_s)
             t_end = float(r.raw.t_s[-1])
             cache: dict = {}
@@ -186,7 +199,7 @@ def _long_runs(long_s: float, fields, tuned) -> list[dict]:
 def _long_text(long_rows, long_s, fields) -> str:
     lines = []
     for kind in LONG_SCENARIOS:
-        lines += [f"long run, {_long_title(kind, long_s)}, seed 0: RMSE q1 / q2 over the motion, and over the "
+        lines += [f"{_kind_word(kind)}, {_long_title(kind, long_s)}, seed 0: RMSE q1 / q2 over the motion, and over the "
                   "last 5 s, deg", f"{'method':<34}" + "".join(f"{f:>34}" for f in fields)]
         for m in METHODS:
             cells = []
@@ -206,7 +219,7 @@ def _write_long(out_dir, long_rows, long_s, fields) -> None:
         w.writerows(long_rows)
     md = []
     for kind in LONG_SCENARIOS:
-        md += ["", f"## Long run, {_long_title(kind, long_s)} (seed 0)", "",
+        md += ["", f"## {_kind_word(kind).capitalize()}, {_long_title(kind, long_s)} (seed 0)", "",
                "| method | " + " | ".join(f"{f}: all / last 5 s (q1, q2)" for f in fields) + " |",
                "|---|" + "---:|" * len(fields)]
         for m in METHODS:
