@@ -147,7 +147,7 @@ _RIG_OPTIONS = {"MAG_MODEL": ("mag_model", MAG_MODEL_CODES), "GYRO_SCALE": ("est
 def apply_rig_model(params: dict, rig_model: dict[str, float], options: bool = True) -> dict:
     """Applies the fusion node's rig model as set with `linkfuse configure` (SET_CONFIG key names:
     L1_LENGTH_M, ..., TORQUE_PSD_N2M2S, and the filter options MAG_MODEL, FIELD_VAR_PER_M,
-    GYRO_SCALE, ACCEL_OFFSET) to filter parameters, the way the node does (RigModel::apply in
+    GYRO_SCALE, ACCEL_OFFSET, JOINT_LIMIT_SIGMA_RAD) to filter parameters, the way the node does (RigModel::apply in
     firmware/lib/linkfuse_app): the magnetometers sit beside the IMU, the options change the
     sensor set already in params. options=False leaves the sensor set alone (a method chosen
     explicitly for a re-fusion)."""

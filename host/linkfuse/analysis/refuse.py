@@ -30,7 +30,7 @@ def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     The priors include the rate variance that adaptive rate noise added (run_batch puts it there).
     A step where the filter set its state instead of updating it (the end of the rest phase: pose,
     biases and offsets set; a divergence reset) is a restart: nothing is smoothed back across it,
-    the steps before it keep their filtered values."""
+    the steps before it are smoothed as if the recording ended there."""
     from .. import _core
 
     m = out["x"].shape[1] - n
@@ -45,7 +45,7 @@ def rts_smooth(out: dict, n: int) -> tuple[np.ndarray, np.ndarray]:
     restart = (out["status"] & (bits["rest_zeroed"] | bits["reset"])) != 0
     for k in range(T - 2, -1, -1):
         if restart[k + 1]:
-            continue  # xs[k], Ps[k] stay the filtered ones; the pass goes on from them
+            continue  # step k keeps its filtered values; the pass goes on backwards from them
         F[: 2 * n, : 2 * n] = Phi[k + 1]
         # C = P F^T Pp^-1, via a solve on the symmetric prior
         C = np.linalg.solve(Pp[k + 1] + reg, F @ P[k]).T
