@@ -120,6 +120,15 @@ def test_virtual_mounts_stream_a_sled_run_through_slcan(program, tmp_path):
     r = refuse(session)
     diff = np.degrees(r.q_filter - r.q_onboard)
     assert np.all(np.sqrt(np.mean(diff ** 2, axis=0)) < 0.01) and np.all(np.abs(diff).max(axis=0) < 0.05), diff
+    # The node's rest phase, reported in STATUS, is the one the offline filter finds (to the
+    # report's 1e-5 rad/s and 1e-3 m/s^2 steps), and not a vacuous one: the simulated BNO055s
+    # have biases of tenths of a degree per second.
+    rest = summary["nodes"]["1"]["rest"]
+    assert rest["state"] == "applied" and rest["samples"] == r.rest["samples"] > 200
+    assert np.allclose(rest["gyro_bias_rad_s"], r.rest["gyro_bias_rad_s"], atol=2e-5)
+    assert np.allclose(rest["accel_offset_m_s2"], r.rest["accel_offset_link_m_s2"], atol=2e-3)
+    assert np.max(np.abs(rest["gyro_bias_rad_s"])) > 1e-3
+    assert "rest" not in summary["nodes"]["2"]
 
 
 def test_faults_in_sil_are_each_reported_and_the_rest_is_kept(program, tmp_path):

@@ -24,9 +24,12 @@ namespace {
 struct MockSensors : SensorPort {
   std::uint16_t flags = proto::kRawMagBnoStale;
   std::uint32_t errors = 0;
+  float gyro_z_rad_s = 0.0f, accel_x_m_s2 = 0.0f;  // what every link reads besides gravity
   void read(int, SensorReading& r) override {
     r = SensorReading{};
     r.accel_m_s2[2] = 9.81f;
+    r.accel_m_s2[0] = accel_x_m_s2;
+    r.gyro_rad_s[2] = gyro_z_rad_s;
     r.mag_a_uT[0] = 20.0f;
     r.mag_b_uT[0] = -20.0f;
     r.flags = flags;
@@ -150,6 +153,57 @@ TEST_CASE("STATUS carries identity, mode, counters and a configuration hash that
   command(r, proto::Opcode::kStop);
   command(r, proto::Opcode::kSetRate, 800);
   CHECK(r.node.config().hash() != h);
+}
+
+TEST_CASE("the fusion node reports its rest phase in STATUS: collecting, then what it applied") {
+  // GIVEN a fusion node and a second mount at rest with a 0.01 rad/s gyro bias and a 0.2 m/s^2
+  // accelerometer offset along x  WHEN 300 ticks pass, then the gyros read a swing  THEN STATUS
+  // says COLLECTING with the samples so far, then APPLIED with the biases and offsets in DBC
+  // units; a node that does not fuse says NONE.
+  Rig fusion, other;
+  fusion.node.begin();
+  command(fusion, proto::Opcode::kSetConfig, floatBits(1.0f), NodeConfig::kFusion);
+  other.node.begin();
+  command(other, proto::Opcode::kSetNodeId, 2);
+  for (Rig* r : {&fusion, &other}) {
+    r->sensors.gyro_z_rad_s = 0.01f;
+    r->sensors.accel_x_m_s2 = 0.2f;
+    command(*r, proto::Opcode::kStart);
+  }
+  auto run = [&](int ticks) {
+    for (int k = 0; k < ticks; ++k) {
+      fusion.clock.now_us += 1000;
+      other.clock.now_us += 1000;
+      other.can.tx.clear();
+      other.node.tick();
+      fusion.node.tick();
+      for (const auto& f : other.can.tx) fusion.can.rx.push_back(f);
+      fusion.node.poll();
+    }
+  };
+  auto status = [](Rig& r) {
+    r.can.tx.clear();
+    r.node.heartbeat();
+    proto::Status s;
+    for (const auto& f : r.can.tx) proto::unpackStatusPage(f, s);
+    return s;
+  };
+  run(300);
+  proto::Status s = status(fusion);
+  CHECK(s.rest_state == std::uint8_t(proto::RestState::kCollecting));
+  CHECK(s.rest_samples == 300);
+  CHECK(s.rest_gyro_bias_0 == 0);
+  for (Rig* r : {&fusion, &other}) r->sensors.gyro_z_rad_s = 1.0f;  // the release
+  run(5);
+  s = status(fusion);
+  CHECK(s.rest_state == std::uint8_t(proto::RestState::kApplied));
+  CHECK(s.rest_samples == 300);
+  CHECK(s.rest_gyro_bias_0 == 1000);  // 0.01 rad/s in 1e-5 rad/s
+  CHECK(std::abs(s.rest_gyro_bias_1 - 1000) < 110);  // link 2's arrives in RAW: 1/16 dps steps
+  CHECK(s.rest_accel_x_0 == 200);     // 0.2 m/s^2 in 1e-3 m/s^2
+  CHECK(s.rest_accel_x_1 == 200);
+  CHECK(s.rest_accel_y_0 == 0);
+  CHECK(status(other).rest_state == std::uint8_t(proto::RestState::kNone));
 }
 
 TEST_CASE("a new node id takes effect after its ACK and is kept by SAVE_CONFIG") {

@@ -65,6 +65,7 @@ class Refusion:
     seconds_filter: float
     seconds_smoother: float
     link_samples: int
+    rest: dict | None = None  # the offline filter's rest estimate (the binding's rest_estimate)
 
 
 def session_arrays(session: str | Path, chain: list[tuple[int, int]] | None = None):
@@ -151,7 +152,7 @@ def refuse(session: str | Path, params: dict | None = None, method: str | None =
     except FileNotFoundError:
         pass
     return Refusion(t, out["x"][:, :n], xs[:, :n], out["x"][:, n:2 * n], xs[:, n:2 * n], onboard, t1 - t0, t2 - t1,
-                    len(t) * n)
+                    len(t) * n, f.rest_estimate)
 
 
 def main(session: str, config: str | None = None, method: str | None = None, take: str | None = None,
@@ -187,6 +188,15 @@ def main(session: str, config: str | None = None, method: str | None = None, tak
             series[f"q{j + 1}_onboard"] = r.q_onboard[:, j]
     np.savetxt(out / "refused.csv", np.column_stack(list(series.values())), delimiter=",", header=",".join(series),
                comments="", fmt="%.6f")
+    if r.rest and r.rest["done"]:
+        ok = "applied" if r.rest["enough"] else "too short, not applied"
+        print(f"rest phase (offline): {ok}, {r.rest['samples']} samples; gyro biases (deg/s) "
+              + ", ".join(f"{np.degrees(b):.3f}" for b in r.rest["gyro_bias_rad_s"]))
+        nodes = (json.loads(man_path.read_text()).get("tables") or {}).get("nodes") or {} if man_path.exists() else {}
+        node_rest = next((v["rest"] for v in nodes.values() if v.get("rest")), None)
+        if node_rest and node_rest.get("gyro_bias_rad_s"):
+            print("rest phase (node, STATUS): " + node_rest["state"] + f", {node_rest['samples']} samples; gyro biases "
+                  "(deg/s) " + ", ".join(f"{np.degrees(b):.3f}" for b in node_rest["gyro_bias_rad_s"]))
     if r.q_onboard is not None:
         d = np.degrees(np.sqrt(np.mean((r.q_filter - r.q_onboard) ** 2, axis=0)))
         print("RMS difference offline vs onboard (deg): " + ", ".join(f"q{j + 1} {v:.3f}" for j, v in enumerate(d)))

@@ -85,8 +85,37 @@ def nodes_from_status(status: dict[str, np.ndarray]) -> dict[int, dict]:
             info["firmware"] = f"{info['fw_major']}.{info['fw_minor']}.{info['fw_patch']}"
         if "config_hash" in info:
             info["config_hash_hex"] = f"0x{info['config_hash']:08x}"
+        rest = _rest_from_status(status, s)
+        if rest:
+            info["rest"] = rest
         nodes[node] = info
     return nodes
+
+
+REST_STATES = ("none", "collecting", "applied", "too short")  # the DBC's STATUS rest_state values
+
+
+def _rest_from_status(status: dict[str, np.ndarray], sel: np.ndarray) -> dict | None:
+    """The fusion node's last rest-phase report (STATUS pages 5-6): state, samples averaged, and
+    per chain link the gyro z bias (rad/s) and in-plane accelerometer offsets (m/s^2, link
+    frame) it applied. None for a node that reports no rest phase."""
+    def last(key):
+        v = status.get(key)
+        if v is None:
+            return None
+        v = v[sel]
+        v = v[~np.isnan(v)]
+        return float(v[-1]) if len(v) else None
+
+    state = last("rest_state")
+    if state is None or int(state) == 0:
+        return None
+    out = {"state": REST_STATES[int(state)] if int(state) < len(REST_STATES) else int(state),
+           "samples": int(last("rest_samples") or 0)}
+    if int(state) == 2:
+        out["gyro_bias_rad_s"] = [last(f"rest_gyro_bias_{j}") for j in range(2)]
+        out["accel_offset_m_s2"] = [[last(f"rest_accel_x_{j}"), last(f"rest_accel_y_{j}")] for j in range(2)]
+    return out
 
 
 def build_tables(session_dir: str | Path, decoder: BatchDecoder | None = None, progress=None) -> dict:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from .dbc import Protocol, default_protocol
 
 MAX_BUS_LOAD = 0.80
-STATUS_PAGES = 5
+STATUS_PAGES = 7
 
 
 @dataclass

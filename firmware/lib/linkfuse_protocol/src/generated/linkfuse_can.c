@@ -5019,6 +5019,12 @@ int linkfuse_can_status_pack(
     const struct linkfuse_can_status_t *src_p,
     size_t size)
 {
+    uint16_t rest_accel_x_0;
+    uint16_t rest_accel_x_1;
+    uint16_t rest_accel_y_0;
+    uint16_t rest_accel_y_1;
+    uint16_t rest_gyro_bias_0;
+    uint16_t rest_gyro_bias_1;
     uint8_t temperature_c;
 
     if (size < 8u) {
@@ -5082,6 +5088,33 @@ int linkfuse_can_status_pack(
         dst_p[7] |= pack_left_shift_u8(src_p->bus_off_count, 0u, 0xffu);
         break;
 
+    case 5:
+        dst_p[1] |= pack_left_shift_u8(src_p->rest_state, 0u, 0xffu);
+        dst_p[2] |= pack_left_shift_u16(src_p->rest_samples, 0u, 0xffu);
+        dst_p[3] |= pack_right_shift_u16(src_p->rest_samples, 8u, 0xffu);
+        rest_gyro_bias_0 = (uint16_t)src_p->rest_gyro_bias_0;
+        dst_p[4] |= pack_left_shift_u16(rest_gyro_bias_0, 0u, 0xffu);
+        dst_p[5] |= pack_right_shift_u16(rest_gyro_bias_0, 8u, 0xffu);
+        rest_gyro_bias_1 = (uint16_t)src_p->rest_gyro_bias_1;
+        dst_p[6] |= pack_left_shift_u16(rest_gyro_bias_1, 0u, 0xffu);
+        dst_p[7] |= pack_right_shift_u16(rest_gyro_bias_1, 8u, 0xffu);
+        break;
+
+    case 6:
+        rest_accel_x_0 = (uint16_t)src_p->rest_accel_x_0;
+        dst_p[1] |= pack_left_shift_u16(rest_accel_x_0, 0u, 0xffu);
+        dst_p[2] |= pack_right_shift_u16(rest_accel_x_0, 8u, 0x0fu);
+        rest_accel_y_0 = (uint16_t)src_p->rest_accel_y_0;
+        dst_p[2] |= pack_left_shift_u16(rest_accel_y_0, 4u, 0xf0u);
+        dst_p[3] |= pack_right_shift_u16(rest_accel_y_0, 4u, 0xffu);
+        rest_accel_x_1 = (uint16_t)src_p->rest_accel_x_1;
+        dst_p[4] |= pack_left_shift_u16(rest_accel_x_1, 0u, 0xffu);
+        dst_p[5] |= pack_right_shift_u16(rest_accel_x_1, 8u, 0x0fu);
+        rest_accel_y_1 = (uint16_t)src_p->rest_accel_y_1;
+        dst_p[5] |= pack_left_shift_u16(rest_accel_y_1, 4u, 0xf0u);
+        dst_p[6] |= pack_right_shift_u16(rest_accel_y_1, 4u, 0xffu);
+        break;
+
     default:
         break;
     }
@@ -5094,6 +5127,12 @@ int linkfuse_can_status_unpack(
     const uint8_t *src_p,
     size_t size)
 {
+    uint16_t rest_accel_x_0;
+    uint16_t rest_accel_x_1;
+    uint16_t rest_accel_y_0;
+    uint16_t rest_accel_y_1;
+    uint16_t rest_gyro_bias_0;
+    uint16_t rest_gyro_bias_1;
     uint8_t temperature_c;
 
     if (size < 8u) {
@@ -5153,6 +5192,53 @@ int linkfuse_can_status_unpack(
         dst_p->spi_errors = unpack_right_shift_u16(src_p[5], 0u, 0xffu);
         dst_p->spi_errors |= unpack_left_shift_u16(src_p[6], 8u, 0xffu);
         dst_p->bus_off_count = unpack_right_shift_u8(src_p[7], 0u, 0xffu);
+        break;
+
+    case 5:
+        dst_p->rest_state = unpack_right_shift_u8(src_p[1], 0u, 0xffu);
+        dst_p->rest_samples = unpack_right_shift_u16(src_p[2], 0u, 0xffu);
+        dst_p->rest_samples |= unpack_left_shift_u16(src_p[3], 8u, 0xffu);
+        rest_gyro_bias_0 = unpack_right_shift_u16(src_p[4], 0u, 0xffu);
+        rest_gyro_bias_0 |= unpack_left_shift_u16(src_p[5], 8u, 0xffu);
+        dst_p->rest_gyro_bias_0 = (int16_t)rest_gyro_bias_0;
+        rest_gyro_bias_1 = unpack_right_shift_u16(src_p[6], 0u, 0xffu);
+        rest_gyro_bias_1 |= unpack_left_shift_u16(src_p[7], 8u, 0xffu);
+        dst_p->rest_gyro_bias_1 = (int16_t)rest_gyro_bias_1;
+        break;
+
+    case 6:
+        rest_accel_x_0 = unpack_right_shift_u16(src_p[1], 0u, 0xffu);
+        rest_accel_x_0 |= unpack_left_shift_u16(src_p[2], 8u, 0x0fu);
+
+        if ((rest_accel_x_0 & (1u << 11)) != 0u) {
+            rest_accel_x_0 |= 0xf000u;
+        }
+
+        dst_p->rest_accel_x_0 = (int16_t)rest_accel_x_0;
+        rest_accel_y_0 = unpack_right_shift_u16(src_p[2], 4u, 0xf0u);
+        rest_accel_y_0 |= unpack_left_shift_u16(src_p[3], 4u, 0xffu);
+
+        if ((rest_accel_y_0 & (1u << 11)) != 0u) {
+            rest_accel_y_0 |= 0xf000u;
+        }
+
+        dst_p->rest_accel_y_0 = (int16_t)rest_accel_y_0;
+        rest_accel_x_1 = unpack_right_shift_u16(src_p[4], 0u, 0xffu);
+        rest_accel_x_1 |= unpack_left_shift_u16(src_p[5], 8u, 0x0fu);
+
+        if ((rest_accel_x_1 & (1u << 11)) != 0u) {
+            rest_accel_x_1 |= 0xf000u;
+        }
+
+        dst_p->rest_accel_x_1 = (int16_t)rest_accel_x_1;
+        rest_accel_y_1 = unpack_right_shift_u16(src_p[5], 4u, 0xf0u);
+        rest_accel_y_1 |= unpack_left_shift_u16(src_p[6], 4u, 0xffu);
+
+        if ((rest_accel_y_1 & (1u << 11)) != 0u) {
+            rest_accel_y_1 |= 0xf000u;
+        }
+
+        dst_p->rest_accel_y_1 = (int16_t)rest_accel_y_1;
         break;
 
     default:
@@ -5303,6 +5389,48 @@ bool linkfuse_can_status_i2c_errors_is_in_phys_range(double value)
     return ((value >= 0.0) && (value <= 4294967295.0));
 }
 
+uint8_t linkfuse_can_status_rest_state_encode(double value)
+{
+    return (uint8_t)(cantools_unsigned_from_double(round(value)));
+}
+
+double linkfuse_can_status_rest_state_decode(uint8_t value)
+{
+    return ((double)value);
+}
+
+bool linkfuse_can_status_rest_state_is_in_range(uint8_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool linkfuse_can_status_rest_state_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 255.0));
+}
+
+int16_t linkfuse_can_status_rest_accel_x_0_encode(double value)
+{
+    return (int16_t)(round(value / 0.001));
+}
+
+double linkfuse_can_status_rest_accel_x_0_decode(int16_t value)
+{
+    return ((double)value * 0.001);
+}
+
+bool linkfuse_can_status_rest_accel_x_0_is_in_range(int16_t value)
+{
+    return ((value >= -2048) && (value <= 2047));
+}
+
+bool linkfuse_can_status_rest_accel_x_0_is_in_phys_range(double value)
+{
+    return ((value >= -2.048) && (value <= 2.047));
+}
+
 uint8_t linkfuse_can_status_fw_major_encode(double value)
 {
     return (uint8_t)(cantools_unsigned_from_double(round(value)));
@@ -5323,6 +5451,48 @@ bool linkfuse_can_status_fw_major_is_in_range(uint8_t value)
 bool linkfuse_can_status_fw_major_is_in_phys_range(double value)
 {
     return ((value >= 0.0) && (value <= 255.0));
+}
+
+uint16_t linkfuse_can_status_rest_samples_encode(double value)
+{
+    return (uint16_t)(cantools_unsigned_from_double(round(value)));
+}
+
+double linkfuse_can_status_rest_samples_decode(uint16_t value)
+{
+    return ((double)value);
+}
+
+bool linkfuse_can_status_rest_samples_is_in_range(uint16_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool linkfuse_can_status_rest_samples_is_in_phys_range(double value)
+{
+    return ((value >= 0.0) && (value <= 65535.0));
+}
+
+int16_t linkfuse_can_status_rest_accel_y_0_encode(double value)
+{
+    return (int16_t)(round(value / 0.001));
+}
+
+double linkfuse_can_status_rest_accel_y_0_decode(int16_t value)
+{
+    return ((double)value * 0.001);
+}
+
+bool linkfuse_can_status_rest_accel_y_0_is_in_range(int16_t value)
+{
+    return ((value >= -2048) && (value <= 2047));
+}
+
+bool linkfuse_can_status_rest_accel_y_0_is_in_phys_range(double value)
+{
+    return ((value >= -2.048) && (value <= 2.047));
 }
 
 uint8_t linkfuse_can_status_fw_minor_encode(double value)
@@ -5367,6 +5537,48 @@ bool linkfuse_can_status_fw_patch_is_in_range(uint8_t value)
 bool linkfuse_can_status_fw_patch_is_in_phys_range(double value)
 {
     return ((value >= 0.0) && (value <= 255.0));
+}
+
+int16_t linkfuse_can_status_rest_gyro_bias_0_encode(double value)
+{
+    return (int16_t)(round(value / 1e-05));
+}
+
+double linkfuse_can_status_rest_gyro_bias_0_decode(int16_t value)
+{
+    return ((double)value * 1e-05);
+}
+
+bool linkfuse_can_status_rest_gyro_bias_0_is_in_range(int16_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool linkfuse_can_status_rest_gyro_bias_0_is_in_phys_range(double value)
+{
+    return ((value >= -0.32768) && (value <= 0.32767));
+}
+
+int16_t linkfuse_can_status_rest_accel_x_1_encode(double value)
+{
+    return (int16_t)(round(value / 0.001));
+}
+
+double linkfuse_can_status_rest_accel_x_1_decode(int16_t value)
+{
+    return ((double)value * 0.001);
+}
+
+bool linkfuse_can_status_rest_accel_x_1_is_in_range(int16_t value)
+{
+    return ((value >= -2048) && (value <= 2047));
+}
+
+bool linkfuse_can_status_rest_accel_x_1_is_in_phys_range(double value)
+{
+    return ((value >= -2.048) && (value <= 2.047));
 }
 
 uint8_t linkfuse_can_status_mode_encode(double value)
@@ -5479,6 +5691,26 @@ bool linkfuse_can_status_spi_errors_is_in_phys_range(double value)
     return ((value >= 0.0) && (value <= 65535.0));
 }
 
+int16_t linkfuse_can_status_rest_accel_y_1_encode(double value)
+{
+    return (int16_t)(round(value / 0.001));
+}
+
+double linkfuse_can_status_rest_accel_y_1_decode(int16_t value)
+{
+    return ((double)value * 0.001);
+}
+
+bool linkfuse_can_status_rest_accel_y_1_is_in_range(int16_t value)
+{
+    return ((value >= -2048) && (value <= 2047));
+}
+
+bool linkfuse_can_status_rest_accel_y_1_is_in_phys_range(double value)
+{
+    return ((value >= -2.048) && (value <= 2.047));
+}
+
 int8_t linkfuse_can_status_temperature_c_encode(double value)
 {
     return (int8_t)(round(value));
@@ -5521,6 +5753,28 @@ bool linkfuse_can_status_n_joints_is_in_range(uint8_t value)
 bool linkfuse_can_status_n_joints_is_in_phys_range(double value)
 {
     return ((value >= 0.0) && (value <= 255.0));
+}
+
+int16_t linkfuse_can_status_rest_gyro_bias_1_encode(double value)
+{
+    return (int16_t)(round(value / 1e-05));
+}
+
+double linkfuse_can_status_rest_gyro_bias_1_decode(int16_t value)
+{
+    return ((double)value * 1e-05);
+}
+
+bool linkfuse_can_status_rest_gyro_bias_1_is_in_range(int16_t value)
+{
+    (void)value;
+
+    return (true);
+}
+
+bool linkfuse_can_status_rest_gyro_bias_1_is_in_phys_range(double value)
+{
+    return ((value >= -0.32768) && (value <= 0.32767));
 }
 
 uint8_t linkfuse_can_status_reset_cause_encode(double value)

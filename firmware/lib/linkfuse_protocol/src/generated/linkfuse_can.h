@@ -144,6 +144,11 @@ extern "C" {
 #define LINKFUSE_CAN_ACK_RESULT_BUSY_CHOICE (4u)
 #define LINKFUSE_CAN_ACK_RESULT_BUDGET_EXCEEDED_CHOICE (5u)
 
+#define LINKFUSE_CAN_STATUS_REST_STATE_NONE_CHOICE (0u)
+#define LINKFUSE_CAN_STATUS_REST_STATE_COLLECTING_CHOICE (1u)
+#define LINKFUSE_CAN_STATUS_REST_STATE_APPLIED_CHOICE (2u)
+#define LINKFUSE_CAN_STATUS_REST_STATE_TOO_SHORT_CHOICE (3u)
+
 #define LINKFUSE_CAN_STATUS_MODE_IDLE_CHOICE (0u)
 #define LINKFUSE_CAN_STATUS_MODE_STREAMING_CHOICE (1u)
 #define LINKFUSE_CAN_STATUS_MODE_CALIBRATING_CHOICE (2u)
@@ -338,16 +343,24 @@ extern "C" {
 #define LINKFUSE_CAN_STATUS_UPTIME_MS_NAME "uptime_ms"
 #define LINKFUSE_CAN_STATUS_SAMPLES_TAKEN_NAME "samples_taken"
 #define LINKFUSE_CAN_STATUS_I2C_ERRORS_NAME "i2c_errors"
+#define LINKFUSE_CAN_STATUS_REST_STATE_NAME "rest_state"
+#define LINKFUSE_CAN_STATUS_REST_ACCEL_X_0_NAME "rest_accel_x_0"
 #define LINKFUSE_CAN_STATUS_FW_MAJOR_NAME "fw_major"
+#define LINKFUSE_CAN_STATUS_REST_SAMPLES_NAME "rest_samples"
+#define LINKFUSE_CAN_STATUS_REST_ACCEL_Y_0_NAME "rest_accel_y_0"
 #define LINKFUSE_CAN_STATUS_FW_MINOR_NAME "fw_minor"
 #define LINKFUSE_CAN_STATUS_FW_PATCH_NAME "fw_patch"
+#define LINKFUSE_CAN_STATUS_REST_GYRO_BIAS_0_NAME "rest_gyro_bias_0"
+#define LINKFUSE_CAN_STATUS_REST_ACCEL_X_1_NAME "rest_accel_x_1"
 #define LINKFUSE_CAN_STATUS_MODE_NAME "mode"
 #define LINKFUSE_CAN_STATUS_LINK_MASK_NAME "link_mask"
 #define LINKFUSE_CAN_STATUS_SAMPLE_RATE_HZ_NAME "sample_rate_hz"
 #define LINKFUSE_CAN_STATUS_SAMPLES_DROPPED_NAME "samples_dropped"
 #define LINKFUSE_CAN_STATUS_SPI_ERRORS_NAME "spi_errors"
+#define LINKFUSE_CAN_STATUS_REST_ACCEL_Y_1_NAME "rest_accel_y_1"
 #define LINKFUSE_CAN_STATUS_TEMPERATURE_C_NAME "temperature_C"
 #define LINKFUSE_CAN_STATUS_N_JOINTS_NAME "n_joints"
+#define LINKFUSE_CAN_STATUS_REST_GYRO_BIAS_1_NAME "rest_gyro_bias_1"
 #define LINKFUSE_CAN_STATUS_RESET_CAUSE_NAME "reset_cause"
 #define LINKFUSE_CAN_STATUS_ROLE_NAME "role"
 #define LINKFUSE_CAN_STATUS_BUS_ERRORS_NAME "bus_errors"
@@ -1592,7 +1605,7 @@ struct linkfuse_can_ack_t {
 /**
  * Signals in message STATUS.
  *
- * Heartbeat, 1-10 Hz, all pages each time. Counters saturate.
+ * Heartbeat, 1-10 Hz, all pages each time. Counters saturate. Pages 5-6: the fusion node's rest phase (state, samples averaged, and per chain link the gyro z bias and the in-plane accelerometer offsets it estimated, link frame, saturating); zero on other nodes.
  *
  * All signal values are as on the CAN bus.
  */
@@ -1644,7 +1657,35 @@ struct linkfuse_can_status_t {
      * Scale: 1
      * Offset: 0
      */
+    uint8_t rest_state;
+
+    /**
+     * Range: -2048..2047 (-2.048..2.047 m/s^2)
+     * Scale: 0.001
+     * Offset: 0
+     */
+    int16_t rest_accel_x_0;
+
+    /**
+     * Range: 0..255 (0..255 -)
+     * Scale: 1
+     * Offset: 0
+     */
     uint8_t fw_major;
+
+    /**
+     * Range: 0..65535 (0..65535 -)
+     * Scale: 1
+     * Offset: 0
+     */
+    uint16_t rest_samples;
+
+    /**
+     * Range: -2048..2047 (-2.048..2.047 m/s^2)
+     * Scale: 0.001
+     * Offset: 0
+     */
+    int16_t rest_accel_y_0;
 
     /**
      * Range: 0..255 (0..255 -)
@@ -1659,6 +1700,20 @@ struct linkfuse_can_status_t {
      * Offset: 0
      */
     uint8_t fw_patch;
+
+    /**
+     * Range: -32768..32767 (-0.32768..0.32767 rad/s)
+     * Scale: 1e-05
+     * Offset: 0
+     */
+    int16_t rest_gyro_bias_0;
+
+    /**
+     * Range: -2048..2047 (-2.048..2.047 m/s^2)
+     * Scale: 0.001
+     * Offset: 0
+     */
+    int16_t rest_accel_x_1;
 
     /**
      * Range: 0..255 (0..255 -)
@@ -1696,6 +1751,13 @@ struct linkfuse_can_status_t {
     uint16_t spi_errors;
 
     /**
+     * Range: -2048..2047 (-2.048..2.047 m/s^2)
+     * Scale: 0.001
+     * Offset: 0
+     */
+    int16_t rest_accel_y_1;
+
+    /**
      * Range: -128..127 (-128..127 degC)
      * Scale: 1
      * Offset: 0
@@ -1708,6 +1770,13 @@ struct linkfuse_can_status_t {
      * Offset: 0
      */
     uint8_t n_joints;
+
+    /**
+     * Range: -32768..32767 (-0.32768..0.32767 rad/s)
+     * Scale: 1e-05
+     * Offset: 0
+     */
+    int16_t rest_gyro_bias_1;
 
     /**
      * Range: 0..255 (0..255 -)
@@ -8928,6 +8997,86 @@ bool linkfuse_can_status_i2c_errors_is_in_phys_range(double value);
  *
  * @return Encoded signal.
  */
+uint8_t linkfuse_can_status_rest_state_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_state_decode(uint8_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_state_is_in_range(uint8_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_state_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+int16_t linkfuse_can_status_rest_accel_x_0_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_accel_x_0_decode(int16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_x_0_is_in_range(int16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_x_0_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
 uint8_t linkfuse_can_status_fw_major_encode(double value);
 
 /**
@@ -8960,6 +9109,86 @@ bool linkfuse_can_status_fw_major_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool linkfuse_can_status_fw_major_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+uint16_t linkfuse_can_status_rest_samples_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_samples_decode(uint16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_samples_is_in_range(uint16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_samples_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+int16_t linkfuse_can_status_rest_accel_y_0_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_accel_y_0_decode(int16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_y_0_is_in_range(int16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_y_0_is_in_phys_range(double value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -9040,6 +9269,86 @@ bool linkfuse_can_status_fw_patch_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool linkfuse_can_status_fw_patch_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+int16_t linkfuse_can_status_rest_gyro_bias_0_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_gyro_bias_0_decode(int16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_gyro_bias_0_is_in_range(int16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_gyro_bias_0_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+int16_t linkfuse_can_status_rest_accel_x_1_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_accel_x_1_decode(int16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_x_1_is_in_range(int16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_x_1_is_in_phys_range(double value);
 
 /**
  * Encode given signal by applying scaling and offset.
@@ -9248,6 +9557,46 @@ bool linkfuse_can_status_spi_errors_is_in_phys_range(double value);
  *
  * @return Encoded signal.
  */
+int16_t linkfuse_can_status_rest_accel_y_1_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_accel_y_1_decode(int16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_y_1_is_in_range(int16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_accel_y_1_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
 int8_t linkfuse_can_status_temperature_c_encode(double value);
 
 /**
@@ -9320,6 +9669,46 @@ bool linkfuse_can_status_n_joints_is_in_range(uint8_t value);
  * @return true if in range, false otherwise.
  */
 bool linkfuse_can_status_n_joints_is_in_phys_range(double value);
+
+/**
+ * Encode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to encode.
+ *
+ * @return Encoded signal.
+ */
+int16_t linkfuse_can_status_rest_gyro_bias_1_encode(double value);
+
+/**
+ * Decode given signal by applying scaling and offset.
+ *
+ * @param[in] value Signal to decode.
+ *
+ * @return Decoded signal.
+ */
+double linkfuse_can_status_rest_gyro_bias_1_decode(int16_t value);
+
+/**
+ * Check that given signal is in allowed range.
+ *
+ * @param[in] value Signal to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_gyro_bias_1_is_in_range(int16_t value);
+
+/**
+ * Check that given physical value is in allowed range before encoding.
+ *
+ * Use this BEFORE calling _encode() to avoid silent integer overflow:
+ *   encode(-1.0) on a [0,100] signal wraps to 255 and passes is_in_range().
+ *   is_in_phys_range(-1.0) correctly returns false.
+ *
+ * @param[in] value Physical signal value to check.
+ *
+ * @return true if in range, false otherwise.
+ */
+bool linkfuse_can_status_rest_gyro_bias_1_is_in_phys_range(double value);
 
 /**
  * Encode given signal by applying scaling and offset.

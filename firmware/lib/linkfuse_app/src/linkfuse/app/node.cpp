@@ -27,6 +27,13 @@ T sat(std::uint64_t v) {
   return T(v > mx ? mx : v);
 }
 
+// v / lsb rounded, saturated to int16 (a STATUS field in raw DBC units).
+std::int16_t rawI16(float v, float lsb) {
+  const float r = std::round(v / lsb);
+  if (!(r == r)) return 0;  // NaN
+  return std::int16_t(r > 32767.0f ? 32767.0f : (r < -32768.0f ? -32768.0f : r));
+}
+
 }  // namespace
 
 RigModel RigModel::thesisRig() {
@@ -392,9 +399,34 @@ void Node::heartbeat() {
   status_.spi_errors = sat<std::uint16_t>(sensors_.spiErrors());
   status_.bus_off_count = sat<std::uint8_t>(can_.busOffCount());
   status_.bus_errors = sat<std::uint8_t>(can_.busErrors());
+  reportRest();
   CanFrame pages[proto::kStatusPages];
   const int n = proto::packStatus(status_, pages);
   for (int k = 0; k < n; ++k) send(pages[k]);
+}
+
+// STATUS pages 5-6: what the fusion node's rest phase estimated (DBC units; the accelerometer
+// offsets' field is 12 bits, +-2.047 m/s^2, and saturates at 2047 raw).
+void Node::reportRest() {
+  static_assert(kChainLinks == 2, "STATUS pages 5-6 carry two chain links");
+  using proto::RestState;
+  const auto& r = ekf_.restEstimate();
+  status_.rest_state = std::uint8_t(!cfg_.fusion ? RestState::kNone
+                                    : !r.done    ? RestState::kCollecting
+                                    : r.enough   ? RestState::kApplied
+                                                 : RestState::kTooShort);
+  status_.rest_samples = sat<std::uint16_t>(std::uint64_t(r.samples < 0 ? 0 : r.samples));
+  const auto off12 = [](float v) {
+    const std::int16_t raw = rawI16(v, 1e-3f);
+    return std::int16_t(raw > 2047 ? 2047 : (raw < -2048 ? -2048 : raw));
+  };
+  const bool applied = cfg_.fusion && r.done && r.enough;
+  status_.rest_gyro_bias_0 = applied ? rawI16(r.gyro_bias_rad_s[0], 1e-5f) : 0;
+  status_.rest_gyro_bias_1 = applied ? rawI16(r.gyro_bias_rad_s[1], 1e-5f) : 0;
+  status_.rest_accel_x_0 = applied ? off12(r.accel_offset_link_m_s2[0].x()) : 0;
+  status_.rest_accel_y_0 = applied ? off12(r.accel_offset_link_m_s2[0].y()) : 0;
+  status_.rest_accel_x_1 = applied ? off12(r.accel_offset_link_m_s2[1].x()) : 0;
+  status_.rest_accel_y_1 = applied ? off12(r.accel_offset_link_m_s2[1].y()) : 0;
 }
 
 }  // namespace linkfuse::app

@@ -177,6 +177,7 @@ class Node {
   void feedFusion(int chain_index, const proto::RawSample& s);
   void stepFusion(std::uint32_t sample_time_us);
   void setupFilter();
+  void reportRest();
   proto::BusConfig busConfig(const NodeConfig& c) const;
 
   SensorPort& sensors_;

@@ -373,7 +373,10 @@ bool unpackAck(const CanFrame& f, Ack& a) {
   X(2, uptime_ms, uptime_ms) X(2, sample_rate_hz, sample_rate_hz) X(2, bus_errors, bus_errors) \
   X(3, samples_taken, samples_taken) X(3, samples_dropped, samples_dropped)                   \
   X(3, can_tx_overruns, can_tx_overruns)                                                      \
-  X(4, i2c_errors, i2c_errors) X(4, spi_errors, spi_errors) X(4, bus_off_count, bus_off_count)
+  X(4, i2c_errors, i2c_errors) X(4, spi_errors, spi_errors) X(4, bus_off_count, bus_off_count) \
+  X(5, rest_state, rest_state) X(5, rest_samples, rest_samples) X(5, rest_gyro_bias_0, rest_gyro_bias_0) \
+  X(5, rest_gyro_bias_1, rest_gyro_bias_1) X(6, rest_accel_x_0, rest_accel_x_0)                \
+  X(6, rest_accel_y_0, rest_accel_y_0) X(6, rest_accel_x_1, rest_accel_x_1) X(6, rest_accel_y_1, rest_accel_y_1)
 
 int packStatus(const Status& s, CanFrame out[kStatusPages]) {
   const std::uint32_t id = makeId(Kind::kStatus, s.node_id);

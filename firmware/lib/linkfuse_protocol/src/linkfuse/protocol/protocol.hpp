@@ -134,8 +134,14 @@ struct Status {
   std::uint32_t i2c_errors = 0;
   std::uint16_t spi_errors = 0;
   std::uint8_t bus_off_count = 0;
+  // The fusion node's rest phase (pages 5-6, raw DBC units: bias 1e-5 rad/s, offsets 1e-3 m/s^2).
+  std::uint8_t rest_state = 0;  // RestState
+  std::uint16_t rest_samples = 0;
+  std::int16_t rest_gyro_bias_0 = 0, rest_gyro_bias_1 = 0;
+  std::int16_t rest_accel_x_0 = 0, rest_accel_y_0 = 0, rest_accel_x_1 = 0, rest_accel_y_1 = 0;
 };
-constexpr int kStatusPages = 5;
+enum class RestState : std::uint8_t { kNone = 0, kCollecting = 1, kApplied = 2, kTooShort = 3 };
+constexpr int kStatusPages = 7;
 // All pages (counters saturate to their field width). Returns kStatusPages.
 int packStatus(const Status& s, CanFrame out[kStatusPages]);
 // Updates the fields of the page in f; returns the page number or -1.
