@@ -248,3 +248,12 @@ def test_receive_buffer_is_enlarged_where_the_bus_has_a_socket():
     finally:
         s.close()
     assert enlarge_receive_buffer(SimpleNamespace()) is None
+
+
+def test_live_display_shows_the_fusion_nodes_rest_report():
+    from linkfuse.capture.live import _rest_text
+
+    info = {"rest_state": 2, "rest_samples": 504, "rest_gyro_bias_0": 0.01, "rest_gyro_bias_1": -0.005}
+    assert _rest_text(info) == "  rest applied (504 samples) gyro biases 0.57/-0.29 dps"
+    assert _rest_text({"rest_state": 1, "rest_samples": 120}) == "  rest collecting (120 samples)"
+    assert _rest_text({}) == "" and _rest_text({"rest_state": 0}) == ""

@@ -240,8 +240,22 @@ class CaptureListener(can.Listener):
             ang = st.last_state.get(node)
             angs = ("  q = [" + ", ".join(f"{np.degrees(a):6.1f}" for a in ang) + "] deg") if ang else ""
             lines.append(f"  node {node:2d}: fw {fw}  mode {info.get('mode', '?')}  uptime {info.get('uptime_ms', 0) / 1e3:.1f} s"
-                         f"  dropped {info.get('samples_dropped', 0):.0f}  i2c errors {info.get('i2c_errors', 0):.0f}{angs}")
+                         f"  dropped {info.get('samples_dropped', 0):.0f}  i2c errors {info.get('i2c_errors', 0):.0f}{angs}"
+                         f"{_rest_text(info)}")
         return "\n".join(lines)
+
+
+def _rest_text(info: dict) -> str:
+    """The fusion node's rest phase as STATUS last reported it, for the live display."""
+    from .session import REST_STATES
+
+    state = int(info.get("rest_state", 0) or 0)
+    if state == 0:
+        return ""
+    text = f"  rest {REST_STATES[state] if state < len(REST_STATES) else state} ({info.get('rest_samples', 0):.0f} samples)"
+    if state == 2:
+        text += " gyro biases " + "/".join(f"{np.degrees(info.get(f'rest_gyro_bias_{j}', 0.0)):.2f}" for j in range(2)) + " dps"
+    return text
 
 
 def compare_nodes(found: dict[int, dict], expected: dict) -> list[str]:
