@@ -61,6 +61,10 @@ struct RestEstimate {
   Vec2<S> mag_mean_link_uT[N];
 };
 
+// What an update measures (the gate and the NIS bookkeeping are per kind). kLimit: the joint
+// stops as measurements (soft joint limits), never gated.
+enum class UpdateKind : unsigned char { kGyro = 0, kAccel, kMag, kLimit, kCount };
+
 struct Counters {
   std::uint32_t steps = 0;
   std::uint32_t nonfinite_inputs = 0;
@@ -70,12 +74,10 @@ struct Counters {
   std::uint32_t mag_gated = 0;
   std::uint32_t clamps = 0;
   std::uint32_t bad_dt = 0;
-  std::uint32_t gated[3] = {0, 0, 0};  // innovation-gate rejections: gyro, accel, mag
+  std::uint32_t gated[int(UpdateKind::kCount)] = {};  // innovation-gate rejections per UpdateKind
   std::uint32_t rate_inflations = 0;   // adaptive rate noise: rows inflated
   std::uint32_t highg_used = 0;        // link-samples where the high-g accelerometer stood in
 };
-
-enum class UpdateKind : unsigned char { kGyro = 0, kAccel, kMag, kCount };
 
 // Derived once from Params (VQF's Coefficients): everything the hot path should not recompute.
 template <int N, typename S>
@@ -322,7 +324,8 @@ class PlanarEkf {
     if (!choleskyInPlace<S, M>(l)) return reject();
     const S gate = kind == UpdateKind::kGyro    ? params_.gate_sigma_gyro
                    : kind == UpdateKind::kAccel ? params_.gate_sigma_accel
-                                                : params_.gate_sigma_mag;
+                   : kind == UpdateKind::kMag   ? params_.gate_sigma_mag
+                                                : S(0);
     if (gate > S(0)) {
       const S g2 = gate * gate;
       bool outlier = false;
@@ -714,26 +717,8 @@ class PlanarEkf {
       m.R(0, 0) = sq(params_.joint_limit_sigma_rad);
       status_ |= kStatusClamped;
       ++counters_.clamps;
-      fuseLimit(m);
+      fuse<1>(m, UpdateKind::kLimit);
     }
-  }
-  // The shared update without the innovation gate and the NIS bookkeeping (a constraint, not a sensor).
-  void fuseLimit(const Measurement<S, 1, kDim>& m) {
-    const Vec<S, kDim> pht = P_ * m.H.transpose();
-    const S s_val = (m.H * pht)(0, 0) + m.R(0, 0);
-    if (!(s_val > S(0)) || !std::isfinite(s_val)) return (void)reject();
-    Vec<S, kDim> k = pht / s_val;
-    if constexpr (kCalib)
-      if (scale_hold_s_ > S(0))
-        for (int i = 0; i < N; ++i) k(Layout::gyroScale(i)) = k(Layout::accelOffset(i)) = S(0);
-    x_ += k * m.y(0);
-    // Joseph form, expanded: P - K (H P) - (P H^T) K^T + K S K^T
-    tmp_.noalias() = (s_val * k) * k.transpose();
-    tmp_.noalias() -= k * pht.transpose();
-    tmp_.noalias() -= pht * k.transpose();
-    P_ += tmp_;
-    P_ = S(0.5) * (P_ + P_.transpose()).eval();
-    checkHealth();
   }
 
   void clampJoints() {
