@@ -166,7 +166,8 @@ def main(session: str, config: str | None = None, method: str | None = None, tak
         method = cfg.get("method", method)
     man_path = Path(session) / "manifest.json"
     method = method or NODE_METHOD
-    rig = (json.loads(man_path.read_text()).get("rig") or {}) if man_path.exists() else {}
+    manifest = json.loads(man_path.read_text()) if man_path.exists() else {}
+    rig = manifest.get("rig") or {}
     if calibration is None:
         calibration = rig.get("calibration")
     if tuning is None:
@@ -192,7 +193,7 @@ def main(session: str, config: str | None = None, method: str | None = None, tak
         ok = "applied" if r.rest["enough"] else "too short, not applied"
         print(f"rest phase (offline): {ok}, {r.rest['samples']} samples; gyro biases (deg/s) "
               + ", ".join(f"{np.degrees(b):.3f}" for b in r.rest["gyro_bias_rad_s"]))
-        nodes = (json.loads(man_path.read_text()).get("tables") or {}).get("nodes") or {} if man_path.exists() else {}
+        nodes = (manifest.get("tables") or {}).get("nodes") or {}
         node_rest = next((v["rest"] for v in nodes.values() if v.get("rest")), None)
         if node_rest and node_rest.get("gyro_bias_rad_s"):
             print("rest phase (node, STATUS): " + node_rest["state"] + f", {node_rest['samples']} samples; gyro biases "
