@@ -126,11 +126,17 @@ inline bool accelMeasurement(const Params<N, S>& p, const ChainCoefficients<N, S
                              Measurement<S, N, D>& m, const S* var_per_imu = nullptr,
                              const std::array<bool, N>* offset_state = nullptr) {
   using L = LayoutOfDim<N, D>;
-  std::array<Vec2<S>, N> a_link_m_s2 = a_raw_link_m_s2;
+  // The readings less their offset states (a copy only in the calibration build, where they apply).
+  std::array<Vec2<S>, N> corrected;
+  const std::array<Vec2<S>, N>* readings = &a_raw_link_m_s2;
   if constexpr (L::kHasCalib)
-    if (offset_state)
+    if (offset_state) {
+      corrected = a_raw_link_m_s2;
       for (int k = 0; k < N; ++k)
-        if ((*offset_state)[k]) a_link_m_s2[k].x() -= x(L::accelOffset(k));
+        if ((*offset_state)[k]) corrected[k].x() -= x(L::accelOffset(k));
+      readings = &corrected;
+    }
+  const std::array<Vec2<S>, N>& a_link_m_s2 = *readings;
   const Vec<S, N> q = x.template segment<N>(L::kAngle);
   const Vec<S, N> qd = x.template segment<N>(L::kRate);
   const Vec<S, N> th = cumulative<N, S>(q);
